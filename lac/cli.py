@@ -308,6 +308,7 @@ def _add_report(sub) -> None:
     p.add_argument("--markdown", default=None, metavar="OUT")
     p.add_argument("--json", default=None, metavar="OUT")
     p.add_argument("--plot", default=None, metavar="OUT.png")
+    p.add_argument("--title", default=None, help="the figure's title (default: the runs' environments)")
 
 
 def _run_report(args) -> int:
@@ -321,9 +322,10 @@ def _run_report(args) -> int:
     if args.markdown:
         atomic_write_text(args.markdown, text)
     if args.json:
-        atomic_write_text(args.json, json.dumps(rows, indent=2) + "\n")
+        payload = {"runs": rows, "seed_means": report.seed_means(rows, at)}
+        atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")
     if args.plot:
-        print(f"wrote {report.plot(rows, args.plot)}")
+        print(f"wrote {report.plot(rows, args.plot, title=args.title)}")
     return 0
 
 

@@ -32,6 +32,17 @@ def reproduce_command(cfg: Config, run_dir: Path) -> str:
     return " ".join(parts)
 
 
+# Fields that do not change what a run learns: runs that differ only in these are seeds of one configuration.
+_NOT_CONFIGURATION = {"seed", "steps", "progress", "data_dir", "generate_data", "log_every", "checkpoint_every",
+                      "keep_checkpoints"}
+
+
+def configuration_key(cfg: Config) -> str:
+    """What a run learns with, minus its seed and bookkeeping: equal keys are seeds of one configuration."""
+    d = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_CONFIGURATION}
+    return json.dumps(d, sort_keys=True, default=list)
+
+
 def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
     rows = []
     for d in run_dirs:
@@ -59,9 +70,51 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "evals": [(e["step"], 100 * e["success"]) for e in evals],
             "final_q_mean": metrics[-1].get("q_mean") if metrics else None,
             "command": reproduce_command(cfg, d),
+            "configuration": configuration_key(cfg),
         }
         rows.append(row)
     return rows
+
+
+def _mean(values):
+    return None if not values or any(v is None for v in values) else sum(values) / len(values)
+
+
+def seed_means(rows: list[dict], at=(10_000, 20_000)) -> list[dict]:
+    """Runs grouped by configuration (all but the seed): the mean success at each step and the mean score.
+
+    A mean is given only when every seed of the group has the value (a run still short of a step gives none).
+    """
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(r["configuration"], []).append(r)
+    out = []
+    for members in groups.values():
+        first = members[0]
+        done = all(m["steps_done"] >= m["steps_planned"] for m in members)
+        out.append({
+            "runs": [m["run"] for m in members],
+            "seeds": [m["seed"] for m in members],
+            "configuration": (f"{first['preset']} ({first['critic']}), {_support_cell(first)}, "
+                              f"{first['actor_loss']} ({first['alpha']:g})"),
+            "success_at": {str(s): _mean([m["success_at"][str(s)] for m in members]) for s in at},
+            "score": _mean([m["score"] for m in members]) if done else None,
+        })
+    return out
+
+
+def _support_cell(r: dict) -> str:
+    lo, hi = r["v_range"]
+    if "/mse/" in r["critic"]:
+        return "none (MSE critic)"
+    cell = f"{r['support']} [{lo:g}, {hi:g}]" if lo is not None else r["support"]
+    if r["reward_scale"] not in (None, 1.0):
+        cell += f", rewards x{r['reward_scale']:.3g}"
+    return cell
+
+
+def _pct(v) -> str:
+    return "—" if v is None else f"{v:.1f}%"
 
 
 def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
@@ -69,14 +122,7 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
            [f"success @{s // 1000}K" for s in at] + ["score (last 3)", "Q mean (last log)"]
     out = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
-        lo, hi = r["v_range"]
-        if "/mse/" in r["critic"]:
-            rng = "none (MSE critic)"
-        else:
-            rng = f"{r['support']} [{lo:g}, {hi:g}]" if lo is not None else r["support"]
-        if r["reward_scale"] not in (None, 1.0):
-            rng += f", rewards x{r['reward_scale']:.3g}"
-        cells = [r["run"], r["preset"], r["critic"], rng, f"{r['actor_loss']} ({r['alpha']:g})", str(r["seed"]),
+        cells = [r["run"], r["preset"], r["critic"], _support_cell(r), f"{r['actor_loss']} ({r['alpha']:g})", str(r["seed"]),
                  f"{r['steps_done']}/{r['steps_planned']}"]
         cells += ["—" if r["success_at"][str(s)] is None else f"{r['success_at'][str(s)]:.0f}%" for s in at]
         if r["score"] is None:
@@ -91,6 +137,17 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
     out.append("Success: % of the evaluation episodes (50 unless the run says otherwise); score: mean of the last "
                "three evaluations (Appendix B), or of all when a run has fewer.")
     out.append("")
+    means = seed_means(rows, at)
+    if any(len(g["runs"]) > 1 for g in means):
+        out.append("Mean over seeds (runs that differ only in the seed):")
+        out.append("")
+        head = ["configuration", "seeds"] + [f"mean success @{s // 1000}K" for s in at] + ["mean score"]
+        out += ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+        for g in means:
+            cells = [g["configuration"], ", ".join(map(str, g["seeds"]))] + [_pct(g["success_at"][str(s)]) for s in at]
+            cells.append(_pct(g["score"]))
+            out.append("| " + " | ".join(cells) + " |")
+        out.append("")
     out.append("Reproduce:")
     out.append("")
     out.append("```")
@@ -99,7 +156,7 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
     return "\n".join(out) + "\n"
 
 
-def plot(rows: list[dict], out: Path) -> Path:
+def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -112,7 +169,10 @@ def plot(rows: list[dict], out: Path) -> Path:
         if r["evals"]:
             xs, ys = zip(*r["evals"])
             ax.plot(xs, ys, "o-", label=r["run"])
-    ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title="puzzle-3x3 learning curves")
+    if title is None:
+        envs = sorted({json.loads(r["configuration"])["env"] for r in rows})
+        title = "learning curves: " + ", ".join(envs)
+    ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
@@ -121,4 +181,4 @@ def plot(rows: list[dict], out: Path) -> Path:
     return Path(out)
 
 
-__all__ = ["collect", "markdown", "plot", "reproduce_command"]
+__all__ = ["collect", "configuration_key", "markdown", "plot", "reproduce_command", "seed_means"]

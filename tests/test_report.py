@@ -25,3 +25,34 @@ def test_report_table_from_run_dirs(exported_runs):
     assert [r["steps_done"] for r in rows] == [30, 30]
     text = markdown(rows)
     assert "| lac-s | tiny |" in text and "lac train --preset tiny" in text
+
+
+def _copy_as_seed(src, dst, seed, success):
+    """A copy of a run directory that claims another seed and another success at every evaluation."""
+    import json
+    import shutil
+
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("checkpoints", "export*", "*.png"))
+    cfg = json.loads((dst / "config.json").read_text())
+    cfg["seed"] = seed
+    (dst / "config.json").write_text(json.dumps(cfg))
+    evals = [{"step": s, "episodes": 50, "success": success} for s in (10, 20, 30)]
+    (dst / "eval.jsonl").write_text("".join(json.dumps(e) + "\n" for e in evals))
+    return evals
+
+
+def test_seed_means_group_runs_that_differ_only_in_the_seed(exported_runs, tmp_path):
+    from lac.report import seed_means
+
+    src = exported_runs["lac-s"]["run_dir"]
+    evals = _copy_as_seed(src, tmp_path / "a", 0, 0.2)
+    _copy_as_seed(src, tmp_path / "b", 1, 0.5)
+    last = evals[-1]["step"]
+    rows = collect([tmp_path / "a", tmp_path / "b", exported_runs["lac-l"]["run_dir"]], at=(last, 10 ** 9))
+    groups = seed_means(rows, at=(last, 10 ** 9))
+    assert [g["seeds"] for g in groups] == [[0, 1], [0]]
+    assert abs(groups[0]["success_at"][str(last)] - 35.0) < 1e-9
+    assert groups[0]["success_at"][str(10 ** 9)] is None  # no seed reached that step: no mean
+    assert abs(groups[0]["score"] - 35.0) < 1e-9
+    text = markdown(rows, at=(last, 10 ** 9))
+    assert "Mean over seeds" in text and "| 0, 1 | 35.0% | — | 35.0% |" in text
