@@ -43,6 +43,18 @@ def configuration_key(cfg: Config) -> str:
     return json.dumps(d, sort_keys=True, default=list)
 
 
+# The training diagnostics the report shows, as the trainer logs them (lac/agent.py, lac/losses.py).
+DIAGNOSTICS = ("q_mean", "target_mean", "critic_loss", "bc_mse", "actor_q_loss", "actor_bc_loss")
+LAST_LOGS = 5
+
+
+def _last_logs(metrics: list[dict]) -> dict:
+    """The mean of each diagnostic over the last ``LAST_LOGS`` logged rows (one log is noisy)."""
+    tail = metrics[-LAST_LOGS:]
+    return {k: (sum(m[k] for m in tail) / len(tail) if tail and all(k in m for m in tail) else None)
+            for k in DIAGNOSTICS}
+
+
 def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
     rows = []
     for d in run_dirs:
@@ -69,6 +81,7 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "score": None if not evals else 100 * final_score(evals),
             "evals": [(e["step"], 100 * e["success"]) for e in evals],
             "final_q_mean": metrics[-1].get("q_mean") if metrics else None,
+            "last_logs": _last_logs(metrics),
             "command": reproduce_command(cfg, d),
             "configuration": configuration_key(cfg),
         }
@@ -148,6 +161,15 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
             cells.append(_pct(g["score"]))
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
+    out.append(f"Critic and actor at the end of each run (mean of the last {LAST_LOGS} logs): Q and the n-step "
+               "target on dataset actions, the critic's loss, the actor's mean squared distance to the dataset "
+               "actions, and the two terms of its loss:")
+    out.append("")
+    out += ["| run | " + " | ".join(DIAGNOSTICS) + " |", "|" + " --- |" * (len(DIAGNOSTICS) + 1)]
+    for r in rows:
+        vals = [r["last_logs"].get(k) for k in DIAGNOSTICS]
+        out.append("| " + " | ".join([r["run"]] + ["—" if v is None else f"{v:.4g}" for v in vals]) + " |")
+    out.append("")
     out.append("Reproduce:")
     out.append("")
     out.append("```")

@@ -56,3 +56,17 @@ def test_seed_means_group_runs_that_differ_only_in_the_seed(exported_runs, tmp_p
     assert abs(groups[0]["score"] - 35.0) < 1e-9
     text = markdown(rows, at=(last, 10 ** 9))
     assert "Mean over seeds" in text and "| 0, 1 | 35.0% | — | 35.0% |" in text
+
+
+def test_last_logs_average_the_tail_of_the_metrics(exported_runs):
+    import json
+
+    from lac.report import DIAGNOSTICS, LAST_LOGS
+
+    run_dir = exported_runs["lac-s"]["run_dir"]
+    metrics = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    (row,) = collect([run_dir])
+    tail = metrics[-LAST_LOGS:]
+    for k in DIAGNOSTICS:
+        assert abs(row["last_logs"][k] - sum(m[k] for m in tail) / len(tail)) < 1e-9 * max(1.0, abs(row["last_logs"][k]))
+    assert "| q_mean | target_mean |" in markdown([row])
