@@ -182,6 +182,7 @@ def _run_eval(args) -> int:
         res = evaluate(lambda o: np.asarray(act(o)), env_id if args.env else run.env, args.episodes,
                        seed=args.seed, progress=True)
         res.update(run_dir=str(args.run_dir), checkpoint=str(path), step=step, env=env_id)
+    res["seed"] = args.seed
     print(f"{res['env']}: success {100 * res['success']:.1f}% over {res['episodes']} episodes "
           f"(mean return {res['return_mean']:.1f}, mean length {res['length_mean']:.0f})")
     if args.json:

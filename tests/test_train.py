@@ -111,11 +111,11 @@ def test_end_to_end_train_eval_checkpoint_resume_and_eval_from_run_dir(tmp_path,
     assert meta["support"]["v_min"] < 0 and meta["dataset_stats"]["reward_min"] >= -9
     s2 = train(run_dir=run_dir, resume=True, steps=300, log=lambda *_: None)
     assert [e["step"] for e in s2["evals"]] == [100, 200, 300]
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", str(run_dir), "--episodes", "2",
+    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", str(run_dir), "--episodes", "2", "--seed", "5",
                         "--json", str(tmp_path / "ev.json")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
     ev = json.loads((tmp_path / "ev.json").read_text())
-    assert ev["step"] == 300 and ev["episodes"] == 2 and 0.0 <= ev["success"] <= 1.0
+    assert ev["step"] == 300 and ev["episodes"] == 2 and 0.0 <= ev["success"] <= 1.0 and ev["seed"] == 5
 
 
 def test_resume_with_only_unreadable_checkpoints_is_an_error_not_a_restart(tmp_path, tiny_data_dir):
