@@ -67,6 +67,7 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
         row = {
             "run": d.name,
             "run_dir": str(d),
+            "env": cfg.env,
             "preset": cfg.preset,
             "critic": f"{cfg.critic}/{cfg.critic_loss}/n={cfg.n_step}",
             "support": cfg.support,
@@ -80,7 +81,6 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "success_at": {str(s): (100 * by_step[s]["success"] if s in by_step else None) for s in at},
             "score": None if not evals else 100 * final_score(evals),
             "evals": [(e["step"], 100 * e["success"]) for e in evals],
-            "final_q_mean": metrics[-1].get("q_mean") if metrics else None,
             "last_logs": _last_logs(metrics),
             "command": reproduce_command(cfg, d),
             "configuration": configuration_key(cfg),
@@ -132,7 +132,7 @@ def _pct(v) -> str:
 
 def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
     head = ["run", "preset", "critic", "support [v_min, v_max]", "actor loss (alpha)", "seed", "steps"] + \
-           [f"success @{s // 1000}K" for s in at] + ["score (last 3)", "Q mean (last log)"]
+           [f"success @{s // 1000}K" for s in at] + ["score (last 3)"]
     out = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
         cells = [r["run"], r["preset"], r["critic"], _support_cell(r), f"{r['actor_loss']} ({r['alpha']:g})", str(r["seed"]),
@@ -144,7 +144,6 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
             cells.append(f"(running: {r['score']:.1f}% so far)")
         else:
             cells.append(f"{r['score']:.1f}%")
-        cells.append("—" if r["final_q_mean"] is None else f"{r['final_q_mean']:.4g}")
         out.append("| " + " | ".join(cells) + " |")
     out.append("")
     out.append("Success: % of the evaluation episodes (50 unless the run says otherwise); score: mean of the last "
@@ -192,7 +191,7 @@ def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
             xs, ys = zip(*r["evals"])
             ax.plot(xs, ys, "o-", label=r["run"])
     if title is None:
-        envs = sorted({json.loads(r["configuration"])["env"] for r in rows})
+        envs = sorted({r["env"] for r in rows})
         title = "learning curves: " + ", ".join(envs)
     ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=title)
     ax.grid(alpha=0.3)
