@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -11,15 +10,17 @@ from typing import Callable
 import jax
 import numpy as np
 
-from export.converters import onnx_from_jax, tflite_from_jax
+from export.converters import onnx_from_jax, onnx_int8, tflite_from_jax
 from export.parity import TOLERANCE, measure, parity_observations
 from lac import __version__
 from lac.atomic import atomic_write_bytes, atomic_write_text
 from lac.errors import UserError
-from runtime.backends import sidecar_path
+from runtime.backends import CHECK_NAME, sidecar_path
+from runtime.integrity import seal_json, seal_onnx, sha256_bytes
 
 FORMAT = "lac-policy"
-FORMAT_VERSION = 1
+# 2: the ONNX file ends with a lac_sha256 digest entry; the TFLite description carries its own digest.
+FORMAT_VERSION = 2
 METADATA_KEY = "lac_policy"
 INPUT_NAME, OUTPUT_NAME = "observation", "action"
 
@@ -56,10 +57,26 @@ def _actor_fn(run, state) -> Callable:
     return act
 
 
+def with_input_check(act: Callable) -> Callable:
+    """``obs -> (action, check)``: ``check = sum(obs - obs)`` per row is 0 iff the row is finite.
+
+    The runtime reads this one number instead of scanning the observation in Python (about 1.5 us
+    of a 10 us call); IEEE arithmetic keeps the compilers from folding ``x - x`` to 0.
+    """
+    import jax.numpy as jnp
+
+    def act_checked(obs):
+        return act(obs), jnp.sum(obs - obs, axis=-1)
+
+    return act_checked
+
+
 # ---- converters ------------------------------------------------------------------------------
 
 def to_onnx_bytes(act: Callable, obs_dim: int, opset: int) -> bytes:
-    return onnx_from_jax(act, [("B", obs_dim)], [INPUT_NAME], OUTPUT_NAME, opset=opset)
+    """Dynamic batch; outputs ``action`` and ``input_check``."""
+    return onnx_from_jax(with_input_check(act), [("B", obs_dim)], [INPUT_NAME], [OUTPUT_NAME, CHECK_NAME],
+                         opset=opset)
 
 
 def _onnx_runner(model: bytes) -> Callable:
@@ -84,8 +101,14 @@ def with_onnx_metadata(model: bytes, metadata: dict) -> bytes:
     return proto.SerializeToString()
 
 
-def to_tflite_bytes(act: Callable, obs_dim: int) -> bytes:
-    return tflite_from_jax(act, [(None, obs_dim)], [INPUT_NAME])
+def to_tflite_bytes(act: Callable, obs_dim: int, calibration: np.ndarray | None = None) -> bytes:
+    """A static batch-1 graph (LiteRT resizes it for batches): 8 operators for an MLP, no shape arithmetic.
+
+    Float graphs carry the ``input_check`` output; an int8 one does not (quantizing the input first
+    would turn NaN into a number), and the runtime checks its input in Python.
+    """
+    fn = act if calibration is not None else with_input_check(act)
+    return tflite_from_jax(fn, [(1, obs_dim)], [INPUT_NAME], calibration=calibration)
 
 
 def _tflite_runner(model: bytes) -> Callable:
@@ -97,20 +120,83 @@ def _tflite_runner(model: bytes) -> Callable:
 
 # ---- the export ------------------------------------------------------------------------------
 
-def default_artifact_path(run_dir: Path, fmt: str) -> Path:
-    return Path(run_dir) / f"policy.{fmt}"
+QUANTIZE = (None, "int8")
+DEFAULT_MAX_SUCCESS_DROP = 0.05  # 5 points of success over the gate's episodes
+DEFAULT_GATE_EPISODES = 50
 
 
-def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None = None, opset: int = 17,
+def _evaluate(*args, **kwargs):
+    from lac.evaluate import evaluate
+
+    return evaluate(*args, **kwargs)
+
+
+class QuantizationGateError(ExportError):
+    """The int8 artifact lost more success than allowed against the float one; nothing was written."""
+
+
+def default_artifact_path(run_dir: Path, fmt: str, quantize: str | None = None) -> Path:
+    return Path(run_dir) / (f"policy.{quantize}.{fmt}" if quantize else f"policy.{fmt}")
+
+
+def _convert(act: Callable, fmt: str, obs_dim: int, opset: int, calibration: np.ndarray | None = None,
+             float_model: bytes | None = None) -> tuple[bytes, Callable]:
+    """Model bytes and a batch runner; int8 when ``calibration`` is given (ONNX quantizes ``float_model``)."""
+    if fmt == "onnx":
+        model = to_onnx_bytes(act, obs_dim, opset) if calibration is None else \
+            onnx_int8(float_model, calibration, INPUT_NAME)
+        return model, _onnx_runner(model)
+    model = to_tflite_bytes(act, obs_dim, calibration)
+    return model, _tflite_runner(model)
+
+
+def calibration_observations(dataset_obs, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, str]:
+    """int8 calibration set: the parity set's distribution (dataset + in-box random observations), another seed.
+
+    Dataset-only calibration clips the random half's range and triples the worst action error.
+    """
+    return parity_observations(dataset_obs, low, high, n=1024, seed=1)
+
+
+def _success_gate(float_run: Callable, int8_run: Callable, env_id: str, episodes: int, seed: int,
+                  max_drop: float, progress: bool) -> dict:
+    """Success of the float and the int8 artifact over the same ``episodes`` seeded episodes."""
+    from lac.evaluate import make_env
+
+    env = make_env(env_id)
+    out = {"episodes": int(episodes), "seed": int(seed), "max_success_drop": float(max_drop)}
+    for name, run in (("float", float_run), ("int8", int8_run)):
+        res = _evaluate(lambda o: run(o[None])[0], env, episodes, seed=seed, progress=progress)
+        out[f"{name}_success"] = res["success"]
+        out[f"{name}_return_mean"] = res["return_mean"]
+    env.close()
+    out["success_drop"] = out["float_success"] - out["int8_success"]
+    return out
+
+
+def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None = None, opset: int = 20,
                   checkpoint_file: str | Path | None = None, tolerance: float | None = None,
-                  parity_n: int = 1000) -> tuple[Path, dict]:
-    """Export the actor of ``run_dir``'s latest (or given) checkpoint; return ``(path, metadata)``."""
+                  parity_n: int = 1000, quantize: str | None = None,
+                  max_success_drop: float = DEFAULT_MAX_SUCCESS_DROP, gate_episodes: int = DEFAULT_GATE_EPISODES,
+                  gate_seed: int = 0, progress: bool = False) -> tuple[Path, dict]:
+    """Export the actor of ``run_dir``'s latest (or given) checkpoint; return ``(path, metadata)``.
+
+    Float artifacts must match the JAX actor within ``tolerance`` (the parity gate). With
+    ``quantize="int8"`` the float graph is built and parity-checked first, then quantized with
+    observations from the run's own data; the int8 artifact's action error against JAX is recorded,
+    and it is written only if its success over ``gate_episodes`` seeded episodes is at most
+    ``max_success_drop`` below the float artifact's on the same episodes.
+    """
     from lac import checkpoint as ckpt
     from lac.data.loading import DatasetError
     from lac.train import restore
 
     if fmt not in TOLERANCE:
         raise ExportError(f"unknown format {fmt!r}; choose onnx or tflite")
+    if quantize not in QUANTIZE:
+        raise ExportError(f"unknown quantization {quantize!r}; choose int8 (or none for float32)")
+    if quantize and gate_episodes < 1:
+        raise ExportError("an int8 export needs at least one gate episode (--gate-episodes)")
     run_dir = Path(run_dir)
     run, state, step, ckpt_path = restore(run_dir, checkpoint_file, make_env=False)
     meta_run = run.metadata
@@ -128,18 +214,14 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
         dataset_obs = run.train_data.observations
     except (AttributeError, DatasetError):
         dataset_obs = None
-    obs, source = parity_observations(dataset_obs, np.asarray(obs_space["low"], float),
-                                      np.asarray(obs_space["high"], float), n=parity_n)
+    low, high = np.asarray(obs_space["low"], float), np.asarray(obs_space["high"], float)
+    obs, source = parity_observations(dataset_obs, low, high, n=parity_n)
 
     t0 = time.time()
-    if fmt == "onnx":
-        model = to_onnx_bytes(act, obs_dim, opset)
-        runner = _onnx_runner(model)
-    else:
-        model = to_tflite_bytes(act, obs_dim)
-        runner = _tflite_runner(model)
+    model, runner = _convert(act, fmt, obs_dim, opset)
     convert_s = time.time() - t0
-    parity = measure(lambda x: np.asarray(reference(x)), runner, obs)
+    ref = lambda x: np.asarray(reference(x))  # noqa: E731
+    parity = measure(ref, runner, obs)
     tol = TOLERANCE[fmt] if tolerance is None else float(tolerance)
     parity.update(tolerance=tol, source=source)
     if not parity["max_abs"] <= tol:
@@ -148,6 +230,28 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
             f"(batch 64: max {parity['batch_64']['max_abs']:.3g}, mean {parity['batch_64']['mean_abs']:.3g}; "
             f"batch 1: max {parity['batch_1']['max_abs']:.3g}, mean {parity['batch_1']['mean_abs']:.3g}); "
             f"no artifact was written")
+    quantization = None
+    if quantize:
+        calib, calib_source = calibration_observations(dataset_obs, low, high)
+        t0 = time.time()
+        float_runner = runner
+        model, runner = _convert(act, fmt, obs_dim, opset, calibration=calib, float_model=model)
+        convert_s += time.time() - t0
+        error = measure(ref, runner, obs)
+        error.update(source=source)
+        gate = _success_gate(float_runner, runner, meta_run["env_id"], gate_episodes, gate_seed,
+                             max_success_drop, progress)
+        quantization = {"scheme": "int8", "recipe": _INT8_RECIPE[fmt], "calibration": calib_source,
+                        "float_parity": parity, "action_error": error, "gate": gate}
+        if gate["success_drop"] > max_success_drop:
+            raise QuantizationGateError(
+                f"int8 {fmt} export of {run_dir} refused: success {100 * gate['int8_success']:.1f}% against "
+                f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes (seed "
+                f"{gate_seed}), a drop of {100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} "
+                f"allowed (max |int8 - JAX| action error {error['max_abs']:.3g}, "
+                f"mean {error['batch_64']['mean_abs']:.3g}); "
+                f"no artifact was written. Export float32, or allow more with --max-success-drop")
+        parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
     metadata = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -164,19 +268,29 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
         "action_space": act_space,
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
+        "input_check_output": CHECK_NAME if (fmt == "onnx" or not quantize) else None,
+        "precision": quantize or "float32",
         "parity": parity,
         "conversion_seconds": round(convert_s, 2),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    path = Path(out) if out is not None else default_artifact_path(run_dir, fmt)
+    if quantization is not None:
+        metadata["quantization"] = quantization
+    path = Path(out) if out is not None else default_artifact_path(run_dir, fmt, quantize)
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "onnx":
         metadata["opset"] = opset
-        atomic_write_bytes(path, with_onnx_metadata(model, metadata))
+        atomic_write_bytes(path, seal_onnx(with_onnx_metadata(model, metadata)))
     else:
-        metadata["sha256"] = hashlib.sha256(model).hexdigest()
+        metadata["sha256"] = sha256_bytes(model)
         atomic_write_bytes(path, model)
-        atomic_write_text(sidecar_path(path), json.dumps(metadata, indent=2) + "\n")
+        atomic_write_text(sidecar_path(path), json.dumps(seal_json(metadata), indent=2) + "\n")
     return path, metadata
 
 
+_INT8_RECIPE = {
+    "onnx": "onnxruntime.quantization.quantize_static: QDQ, uint8 activations, per-channel int8 weights, "
+            "Gemm/MatMul only, MinMax calibration",
+    "tflite": "TFLite converter full-integer (TFLITE_BUILTINS_INT8), float32 input/output, representative "
+              "dataset of single observations",
+}

@@ -14,4 +14,12 @@ def load(path, backend: str = "auto", threads: int = 1, **kwargs):
     return _load(path, backend=backend, threads=threads, **kwargs)
 
 
-__all__ = ["__version__", "load"]
+def __getattr__(name):
+    if name in ("LoadError", "Policy"):  # the runtime's, imported on first use
+        import runtime.policy
+
+        return getattr(runtime.policy, name)
+    raise AttributeError(f"module 'lac' has no attribute {name!r}")
+
+
+__all__ = ["__version__", "load", "LoadError", "Policy"]

@@ -1,8 +1,12 @@
-"""Checkpoints: flax msgpack (no pickle), written atomically, the last few kept.
+"""Checkpoints: flax msgpack (no pickle), written atomically, sealed with a digest, the last few kept.
 
-A checkpoint file holds the whole train state plus the sampler's RNG state and the step, so a
-resumed run continues bit for bit. ``latest`` skips files that do not parse, so a ``kill -9`` at any
-moment leaves the newest complete checkpoint loadable.
+A checkpoint holds the whole train state plus the sampler's RNG state and the step, so a resumed
+run continues bit for bit. The file is a small msgpack envelope ``{format, version, sha256,
+payload}`` around the serialised state: the payload's sha256 is checked before anything is
+restored, so a corrupted checkpoint is an error naming the file, never a silently different state.
+Writes are atomic (temporary file, fsync, rename), so a ``kill -9`` at any moment leaves the
+newest complete checkpoint in place; a checkpoint that fails its check is never skipped for an
+older one without the user's say (move it aside, or name the older one with ``--checkpoint``).
 """
 
 from __future__ import annotations
@@ -10,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import warnings
 from pathlib import Path
 
 import jax
@@ -20,6 +25,7 @@ from lac.atomic import atomic_write_bytes
 from lac.errors import UserError
 
 _NAME = re.compile(r"^ckpt_(\d{9})\.msgpack$")
+ENVELOPE_FORMAT, ENVELOPE_VERSION = "lac-checkpoint", 2
 
 
 class CheckpointError(UserError):
@@ -41,7 +47,7 @@ def save(ckpt_dir: Path, state, step: int, extra: dict, keep: int = 3) -> Path:
         "step": int(step),
     }
     path = checkpoint_path(ckpt_dir, step)
-    atomic_write_bytes(path, serialization.msgpack_serialize(payload))
+    atomic_write_bytes(path, seal(serialization.msgpack_serialize(payload)))
     # Prune only checkpoints at or before this step: never the one just written.
     upto = [p for p in list_checkpoints(ckpt_dir) if _step_of(p) <= step]
     for old in upto[:-keep]:
@@ -60,16 +66,62 @@ def list_checkpoints(ckpt_dir: Path) -> list[Path]:
     return sorted(p for p in ckpt_dir.iterdir() if _NAME.match(p.name))
 
 
+def seal(payload: bytes) -> bytes:
+    """The envelope: the payload and its sha256."""
+    return serialization.msgpack_serialize({"format": ENVELOPE_FORMAT, "version": ENVELOPE_VERSION,
+                                            "sha256": hashlib.sha256(payload).hexdigest(), "payload": payload})
+
+
+def _unseal(path: Path, data: bytes) -> bytes:
+    """The verified payload bytes of a checkpoint file (format-1 files, without an envelope, with a warning)."""
+    try:
+        outer = serialization.msgpack_restore(data)
+    except Exception as e:
+        raise CheckpointError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e}); it is truncated or "
+                              f"corrupted. {_older_hint(path)}") from e
+    if isinstance(outer, dict) and outer.get("format") == ENVELOPE_FORMAT:
+        if outer.get("version") != ENVELOPE_VERSION or set(outer) != {"format", "version", "sha256", "payload"}:
+            raise CheckpointError(f"checkpoint {path} has an unknown envelope (version {outer.get('version')!r}, "
+                                  f"fields {sorted(outer)}): corrupted, or written by a newer lac-rl. "
+                                  f"{_older_hint(path)}")
+        payload, recorded = outer.get("payload"), outer.get("sha256")
+        if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != recorded:
+            raise CheckpointError(f"checkpoint {path} failed its integrity check (sha256 of its content does not "
+                                  f"match the recorded digest): the file is corrupted. {_older_hint(path)}")
+        return payload
+    if isinstance(outer, dict) and {"state", "extra", "step"} <= set(outer) and "format" not in outer:
+        warnings.warn(f"checkpoint {path} was written before checkpoints carried a digest; it cannot be checked "
+                      f"for corruption", RuntimeWarning, stacklevel=3)
+        return data
+    raise CheckpointError(f"checkpoint {path} is not a LAC checkpoint (or its header is corrupted). "
+                          f"{_older_hint(path)}")
+
+
+def _older_hint(path: Path) -> str:
+    older = [p for p in list_checkpoints(Path(path).parent) if _step_of(p) < _step_of(path)] \
+        if _NAME.match(Path(path).name) else []
+    if older:
+        return (f"Move it aside to resume from the previous checkpoint {older[-1].name}, or name that one with "
+                f"--checkpoint {older[-1]}.")
+    return "No older checkpoint is left in its directory; the run has to start again."
+
+
 def load(path: Path, template):
     """Restore ``(state, extra, step)`` from a checkpoint file into the structure of ``template``."""
     path = Path(path)
     try:
-        payload = serialization.msgpack_restore(path.read_bytes())
+        data = path.read_bytes()
+    except OSError as e:
+        raise CheckpointError(f"checkpoint {path} cannot be read ({e.strerror or e})") from e
+    body = _unseal(path, data)
+    try:
+        payload = serialization.msgpack_restore(body)
         state = serialization.from_state_dict(template, payload["state"])
         extra = json.loads(payload["extra"])
         step = int(payload["step"])
     except Exception as e:  # msgpack raises several types on truncated or foreign bytes
-        raise CheckpointError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e})") from e
+        raise CheckpointError(f"checkpoint {path} cannot be restored ({type(e).__name__}: {e}). "
+                              f"{_older_hint(path)}") from e
     # Shapes must match the template exactly (from_state_dict does not check them).
     for a, b in zip(jax.tree_util.tree_leaves(template), jax.tree_util.tree_leaves(state)):
         if np.shape(a) != np.shape(b):
@@ -79,20 +131,16 @@ def load(path: Path, template):
 
 
 def latest(ckpt_dir: Path, template):
-    """The newest checkpoint that loads, as ``(state, extra, step, path)``; None if there are none.
+    """The newest checkpoint, as ``(state, extra, step, path)``; None if there are none.
 
-    A file that does not load (cut by a crash) is skipped for an older one; if files exist but
-    none loads, that is an error, not a fresh start.
+    Writes are atomic, so the newest file is complete unless it was damaged afterwards: a newest
+    checkpoint that fails to load or to verify is an error naming it (and the older one to use),
+    never a silent fallback to older weights.
     """
-    errors = []
-    for path in reversed(list_checkpoints(ckpt_dir)):
-        try:
-            return (*load(path, template), path)
-        except CheckpointError as e:
-            errors.append(str(e))
-    if errors:
-        raise CheckpointError("no checkpoint in " + str(ckpt_dir) + " can be loaded:\n  " + "\n  ".join(errors))
-    return None
+    found = list_checkpoints(ckpt_dir)
+    if not found:
+        return None
+    return (*load(found[-1], template), found[-1])
 
 
 def digest(path: Path) -> str:

@@ -112,6 +112,8 @@ def _add_train(sub) -> None:
     p.add_argument("--run-dir", default=None, help="run directory (default runs/<env>-<preset>-seed<seed>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
                    help="continue RUN_DIR from its latest checkpoint (its saved config; --steps may extend it)")
+    p.add_argument("--checkpoint", default=None, metavar="FILE",
+                   help="with --resume: continue from this checkpoint instead of the latest (later ones are set aside)")
     _config_options(p)
 
 
@@ -132,8 +134,13 @@ def _run_train(args) -> int:
     from lac.train import train
 
     if args.resume:
-        summary = train(run_dir=args.resume, resume=True, steps=args.steps, progress=args.progress)
+        summary = train(run_dir=args.resume, resume=True, steps=args.steps, progress=args.progress,
+                        checkpoint_file=args.checkpoint)
     else:
+        if args.checkpoint:
+            from lac.errors import UserError
+
+            raise UserError("--checkpoint needs --resume RUN_DIR")
         summary = train(config_from_args(args), run_dir=args.run_dir)
     score = summary["score"]
     print(f"run {summary['run_dir']}: {summary['steps']} steps in {summary['wall_seconds']:.0f} s; "
@@ -201,20 +208,37 @@ def _add_export(sub) -> None:
     p.add_argument("run_dir")
     p.add_argument("--format", default="onnx", choices=["onnx", "tflite"])
     p.add_argument("--out", default=None, help="output file (default RUN_DIR/policy.<format>)")
-    p.add_argument("--opset", type=int, default=17, help="ONNX opset (default 17)")
+    p.add_argument("--opset", type=int, default=20, help="ONNX opset (default 20: one Gelu node per layer)")
     p.add_argument("--checkpoint", default=None, help="a specific checkpoint file (default: the latest)")
+    p.add_argument("--quantize", default=None, choices=["int8"],
+                   help="int8: quantize with the run's own observations (default RUN_DIR/policy.int8.<format>); "
+                        "written only if success over --gate-episodes is within --max-success-drop of float's")
+    p.add_argument("--max-success-drop", type=float, default=5.0, metavar="POINTS",
+                   help="int8 gate: largest allowed drop in success, in percentage points (default 5)")
+    p.add_argument("--gate-episodes", type=int, default=50, help="int8 gate: evaluation episodes (default 50)")
+    p.add_argument("--gate-seed", type=int, default=0, help="int8 gate: seed of the evaluation episodes")
 
 
 def _run_export(args) -> int:
     from export.artifact import export_policy
 
     path, meta = export_policy(args.run_dir, args.format, args.out, opset=args.opset,
-                               checkpoint_file=args.checkpoint)
+                               checkpoint_file=args.checkpoint, quantize=args.quantize,
+                               max_success_drop=args.max_success_drop / 100.0, gate_episodes=args.gate_episodes,
+                               gate_seed=args.gate_seed, progress=True)
     par = meta["parity"]
-    print(f"wrote {path} ({path.stat().st_size / 1024:.1f} KiB; step {meta['training_step']}, {meta['env_id']})")
-    print(f"parity vs JAX on {par['source']}: batch 64 max {par['batch_64']['max_abs']:.2e} "
+    print(f"wrote {path} ({path.stat().st_size / 1024:.1f} KiB, {meta['precision']}; step {meta['training_step']}, "
+          f"{meta['env_id']})")
+    what = "parity" if par["tolerance"] is not None else "int8 action error"
+    print(f"{what} vs JAX on {par['source']}: batch 64 max {par['batch_64']['max_abs']:.2e} "
           f"mean {par['batch_64']['mean_abs']:.2e}; batch 1 max {par['batch_1']['max_abs']:.2e} "
-          f"mean {par['batch_1']['mean_abs']:.2e} (tolerance {par['tolerance']:g})")
+          f"mean {par['batch_1']['mean_abs']:.2e}"
+          + (f" (tolerance {par['tolerance']:g})" if par["tolerance"] is not None else ""))
+    if "quantization" in meta:
+        g = meta["quantization"]["gate"]
+        print(f"success gate over {g['episodes']} episodes (seed {g['seed']}): int8 {100 * g['int8_success']:.1f}% "
+              f"vs float {100 * g['float_success']:.1f}% (drop {100 * g['success_drop']:.1f} points, allowed "
+              f"{100 * g['max_success_drop']:g}); mean return {g['int8_return_mean']:.1f} vs {g['float_return_mean']:.1f}")
     return 0
 
 

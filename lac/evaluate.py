@@ -2,20 +2,67 @@
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from typing import Callable
 
 import numpy as np
 
+# The two warnings that building an OGBench env prints on a headless machine, filtered by message
+# only while an env is built (every other warning still shows).
+_BOX_CAST = r".*precision lowered by casting to float32"
+_NO_DISPLAY = r".*DISPLAY environment variable is missing"
+
+
+@contextlib.contextmanager
+def quiet_env_construction():
+    """Silence gymnasium's float64-bounds cast warning and glfw's missing-display warning, nothing else."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=_BOX_CAST, category=UserWarning)
+        warnings.filterwarnings("ignore", message=_NO_DISPLAY)
+        yield
+
+
+def fix_action_space(env):
+    """Give an env whose ``action_space`` property builds a new Box on every access one float32 Box.
+
+    OGBench's manipulation envs return ``Box(low=-np.ones(5), ...)`` from a property: float64
+    bounds (gymnasium warns on each build) and a fresh, unseeded generator each time, which their
+    ``reset`` samples from for its goal-settling steps, so a seeded reset was not reproducible. The
+    unwrapped env gets a one-off subclass whose ``action_space`` is one float32 Box, reseeded by
+    every ``reset(seed=...)``. Envs without such a property are returned unchanged.
+    """
+    from gymnasium.spaces import Box
+
+    base = env.unwrapped
+    cls = type(base)
+    prop = getattr(cls, "action_space", None)
+    if not isinstance(prop, property) or getattr(cls, "_lac_fixed_action_space", False):
+        return env
+    with quiet_env_construction():
+        space = prop.fget(base)
+    if not isinstance(space, Box):
+        return env
+    box = Box(np.asarray(space.low, np.float32), np.asarray(space.high, np.float32), space.shape, np.float32)
+
+    def reset(self, *args, seed=None, **kwargs):
+        if seed is not None:
+            box.seed(int(seed))
+        return cls.reset(self, *args, seed=seed, **kwargs)
+
+    base.__class__ = type(cls.__name__, (cls,), {"action_space": box, "reset": reset, "_lac_fixed_action_space": True,
+                                                 "__module__": cls.__module__, "__qualname__": cls.__qualname__})
+    return env
+
 
 def make_env(env_id: str):
     """A singletask OGBench env by gymnasium id (registers OGBench's envs first)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with quiet_env_construction():
         import gymnasium
         import ogbench  # noqa: F401  (registers the envs)
 
-        return gymnasium.make(env_id)
+        env = gymnasium.make(env_id)
+    return fix_action_space(env)
 
 
 def evaluate(act: Callable[[np.ndarray], np.ndarray], env_or_id, episodes: int = 50, seed: int = 0,

@@ -161,8 +161,12 @@ def final_score(evals: list[dict]) -> float | None:
 
 
 def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: bool = False,
-          steps: int | None = None, progress: bool | None = None, log=print) -> dict:
+          steps: int | None = None, progress: bool | None = None, log=print,
+          checkpoint_file: str | Path | None = None) -> dict:
     """Train a new run from ``cfg``, or resume ``run_dir`` (its saved config; ``steps`` may extend it).
+
+    ``checkpoint_file``: resume from this checkpoint of the run instead of the latest; the run's
+    later checkpoints are set aside (renamed ``.ckpt_*.superseded``), as the run continues from there.
 
     Returns the final summary, also written to ``summary.json``.
     """
@@ -196,7 +200,10 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
                               f"{before.get('reward_scale')}; the dataset now gives {run.metadata['support']} and "
                               f"{run.metadata['reward_scale']}. Was the dataset replaced? Resume with the original.")
     if resume:
-        found = checkpoint.latest(ckpt_dir, state)
+        if checkpoint_file is not None:
+            found = _from_checkpoint(Path(checkpoint_file), ckpt_dir, state)
+        else:
+            found = checkpoint.latest(ckpt_dir, state)
         if found is not None:
             state, extra, start, path = found
             sampler.set_state(extra["sampler"])
@@ -295,6 +302,17 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
     atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     plot_curves(run_dir)
     return summary
+
+
+def _from_checkpoint(path: Path, ckpt_dir: Path, template):
+    """Load a named checkpoint of this run; drop the run's later ones (they would shadow it on the next resume)."""
+    if path.resolve().parent != ckpt_dir.resolve():
+        raise RunDirError(f"{path} is not a checkpoint of this run (its checkpoints are in {ckpt_dir})")
+    state, extra, step = checkpoint.load(path, template)
+    for later in checkpoint.list_checkpoints(ckpt_dir):
+        if later.name > path.name:
+            later.rename(later.with_name(f".{later.name}.superseded"))
+    return state, extra, step, path
 
 
 def restore(run_dir: str | Path, checkpoint_file: str | Path | None = None, make_env: bool = True):

@@ -5,11 +5,14 @@ ONNX Runtime (base install) and LiteRT (``ai-edge-litert``, the ``tflite`` extra
 
 from __future__ import annotations
 
-import hashlib
 import json
+import math
+import threading
 from pathlib import Path
 
 import numpy as np
+
+from runtime.integrity import IntegrityError, json_digest_ok, onnx_digest_state, sha256_bytes
 
 METADATA_KEY = "lac_policy"
 
@@ -23,7 +26,60 @@ def sidecar_path(tflite_path) -> Path:
     return Path(str(tflite_path) + ".json")
 
 
-class OnnxBackend:
+CHECK_NAME = "input_check"  # optional second output: sum(obs - obs) per row, 0 iff the row is finite
+
+
+class _PerThread:
+    """Batch-1 call paths kept per thread (a binding or an interpreter is never shared between threads).
+
+    ``act1(obs)`` returns the action for one float32 observation of the model's shape (any strides),
+    or None when the observation is not finite (unless ``allow_nonfinite``): the caller then takes
+    the slow path, which raises the descriptive error. A fresh array is returned each call.
+    """
+
+    allow_nonfinite = False
+
+    def _init_threads(self) -> None:
+        self._tls = threading.local()
+
+    def act1(self, obs: np.ndarray):
+        try:
+            f = self._tls.act1
+        except AttributeError:
+            f = self._tls.act1 = self._make_act1()
+        return f(obs)
+
+    def _wrap(self, x0, y0, c0, invoke):
+        """The hot path around one bound input row ``x0``, output row ``y0`` and check cell ``c0``."""
+        copyto, isfinite = np.copyto, math.isfinite
+        if self.allow_nonfinite:
+            def act1(obs):
+                copyto(x0, obs)
+                invoke()
+                return y0.copy()  # the engine reuses its buffer on the next call
+        elif c0 is not None:  # the graph computes the finiteness check
+            def act1(obs):
+                copyto(x0, obs)
+                invoke()
+                return y0.copy() if c0[0] == 0.0 else None
+        else:
+            def act1(obs):
+                if not isfinite(obs.dot(obs)) and not np.isfinite(obs).all():
+                    return None
+                copyto(x0, obs)
+                invoke()
+                return y0.copy()
+        return act1
+
+
+class OnnxBackend(_PerThread):
+    """ONNX Runtime, one thread per session by default.
+
+    Batch 1: per thread, an IO binding of preallocated input/output rows, run through the session's
+    C-level ``run_with_iobinding`` with one ``RunOptions`` (about 3 us cheaper than ``session.run``).
+    Batches: ``session.run``, which ONNX Runtime makes safe to call from several threads.
+    """
+
     name = "onnxruntime"
 
     def __init__(self, model: bytes, threads: int = 1, source: str = "<bytes>"):
@@ -40,23 +96,79 @@ class OnnxBackend:
         except Exception as e:
             raise BackendError(f"{source} is not a loadable ONNX model ({type(e).__name__}: "
                                f"{str(e).splitlines()[0][:200]})") from e
+        self._ort = ort
         props = self.session.get_modelmeta().custom_metadata_map
-        self.metadata = json.loads(props[METADATA_KEY]) if METADATA_KEY in props else None
+        try:
+            self.metadata = json.loads(props[METADATA_KEY]) if METADATA_KEY in props else None
+        except ValueError as e:
+            raise BackendError(f"{source} carries an unreadable LAC description ({e})") from e
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         self.input_name = inputs[0].name
         self.output_name = outputs[0].name
-        self._run = self.session.run
+        self.check_name = next((o.name for o in outputs[1:] if o.name == CHECK_NAME), None)
         self._outputs = [self.output_name]
+        self._run_options = ort.RunOptions()
+        self._init_threads()
 
     @classmethod
-    def from_path(cls, path: Path, threads: int = 1) -> "OnnxBackend":
-        return cls(_read(path), threads, source=str(path))
+    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> "OnnxBackend":
+        """Load a ``.onnx`` file; with ``verify``, its ``lac_sha256`` digest must match its bytes first."""
+        model = _read(path)
+        integrity = "unverified"
+        if verify:
+            try:
+                integrity = "verified" if onnx_digest_state(model) == "ok" else "absent"
+            except IntegrityError as e:
+                raise BackendError(f"{path} failed its integrity check ({e}): the file was corrupted or modified "
+                                   f"after export. Re-export it: lac export RUN_DIR --format onnx") from None
+            except ValueError as e:
+                raise BackendError(f"{path} is not a loadable ONNX model (truncated or garbled: {e}); "
+                                   f"re-export it or copy it again") from None
+        backend = cls(model, threads, source=str(path))
+        backend.integrity = integrity
+        return backend
 
     def run(self, x: np.ndarray) -> np.ndarray:
-        return self._run(self._outputs, {self.input_name: x})[0]
+        """A C-contiguous float32 batch ``(B, obs_dim)`` -> ``(B, act_dim)``."""
+        return self.session.run(self._outputs, {self.input_name: x}, self._run_options)[0]
+
+    def _make_act1(self):
+        ort = self._ort
+        in_shape = self.session.get_inputs()[0].shape
+        out_shape = self.session.get_outputs()[0].shape
+        x = np.zeros((1, int(in_shape[1])), np.float32)
+        y = np.zeros((1, int(out_shape[1])), np.float32)
+        c = np.zeros(1, np.float32) if self.check_name else None
+        binding = self.session.io_binding()
+        values = [ort.OrtValue.ortvalue_from_numpy(a) for a in (x, y) + ((c,) if c is not None else ())]
+        binding.bind_ortvalue_input(self.input_name, values[0])
+        binding.bind_ortvalue_output(self.output_name, values[1])
+        if c is not None:
+            binding.bind_ortvalue_output(self.check_name, values[2])
+        sess, opts = self.session, self._run_options
+        c_run, c_binding = getattr(sess, "_sess", None), getattr(binding, "_iobinding", None)
+        if c_run is not None and hasattr(c_run, "run_with_iobinding") and c_binding is not None:
+            run_c = c_run.run_with_iobinding
+
+            def invoke():
+                run_c(c_binding, opts)
+        else:  # the public call: about 1 us more
+            def invoke():
+                sess.run_with_iobinding(binding, opts)
+        act1 = self._wrap(x[0], y[0], c, invoke)
+        act1._keep = (binding, values, x, y, c)  # the OrtValues share these buffers
+        return act1
 
 
-class LiteRTBackend:
+class LiteRTBackend(_PerThread):
+    """LiteRT (``ai-edge-litert``): interpreters are not thread-safe, so each thread gets its own.
+
+    Batch 1: per thread, an interpreter that is never resized, with numpy views of its input and
+    output buffers held for its life (writing the view and ``Invoke`` skip ``set_tensor`` and
+    ``get_tensor``). Batches: per thread, a second interpreter resized when the batch size changes.
+    Artifacts are converted at a static batch of 1, which LiteRT resizes for batches.
+    """
+
     name = "litert"
 
     def __init__(self, model: bytes, threads: int = 1, source: str = "<bytes>"):
@@ -66,45 +178,109 @@ class LiteRTBackend:
             from ai_edge_litert.interpreter import Interpreter
         except ImportError as e:
             raise BackendError("LiteRT is not installed: pip install 'lac-rl[tflite]' (ai-edge-litert)") from e
-        self._model = model  # the interpreter reads from this buffer
+        self._Interpreter = Interpreter
+        self._model = model  # the interpreters read from this buffer
+        self._threads = int(threads)
         try:
-            self.interp = Interpreter(model_content=model, num_threads=int(threads))
-            self.interp.allocate_tensors()
+            probe = self._new()
         except Exception as e:
             raise BackendError(f"{source} cannot be loaded by LiteRT ({type(e).__name__}: {e})") from e
-        self._in = self.interp.get_input_details()[0]["index"]
-        self._out = self.interp.get_output_details()[0]["index"]
-        self._batch = int(self.interp.get_input_details()[0]["shape"][0])
+        outs = probe.get_output_details()
+        actions = [d for d in outs if len(d["shape"]) == 2]
+        checks = [d for d in outs if len(d["shape"]) == 1]
+        if len(actions) != 1:
+            raise BackendError(f"{source} has {len(outs)} outputs and no single (B, act_dim) action output")
+        self._action_pos = outs.index(actions[0])
+        self._check_pos = outs.index(checks[0]) if len(checks) == 1 and len(outs) == 2 else None
         self.metadata = None
+        self._init_threads()
+
+    def _new(self):
+        interp = self._Interpreter(model_content=self._model, num_threads=self._threads)
+        interp.allocate_tensors()
+        return interp
 
     @classmethod
-    def from_path(cls, path: Path, threads: int = 1) -> "LiteRTBackend":
-        """Load a ``.tflite`` with its JSON description; the file's digest must match the description's."""
+    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> "LiteRTBackend":
+        """Load a ``.tflite`` with its JSON description; with ``verify``, both digests must match."""
         side = sidecar_path(path)
         if not side.exists():
             raise BackendError(f"{path} has no description {side.name} beside it; a LAC TFLite artifact is the "
                                f".tflite file and its .json (re-export with lac export --format tflite)")
         try:
             meta = json.loads(side.read_text())
-        except ValueError as e:
+        except (ValueError, UnicodeDecodeError) as e:
             raise BackendError(f"{side} is not valid JSON ({e})") from e
+        if not isinstance(meta, dict):
+            raise BackendError(f"{side} is not a LAC policy description (a JSON object)")
         model = _read(path)
-        digest = hashlib.sha256(model).hexdigest()
-        if meta.get("sha256") != digest:
-            raise BackendError(f"{path} does not match its description {side.name} (sha256 {digest[:12]}... vs "
-                               f"{str(meta.get('sha256'))[:12]}...): the file is truncated, corrupted or replaced")
+        integrity = "unverified"
+        if verify:
+            own = json_digest_ok(meta)
+            if own is False:
+                raise BackendError(f"{side} failed its integrity check (its description_sha256 does not match its "
+                                   f"content): the description was corrupted or edited. Re-export: lac export "
+                                   f"RUN_DIR --format tflite")
+            digest = sha256_bytes(model)
+            if meta.get("sha256") != digest:
+                raise BackendError(f"{path} does not match its description {side.name} (sha256 {digest[:12]}... vs "
+                                   f"{str(meta.get('sha256'))[:12]}...): the file is truncated, corrupted or "
+                                   f"replaced. Re-export: lac export RUN_DIR --format tflite")
+            integrity = "verified" if own else "absent"
         backend = cls(model, threads, source=str(path))
-        backend.metadata = meta
+        backend.metadata = {k: v for k, v in meta.items() if k != "description_sha256"}
+        backend.integrity = integrity
         return backend
 
     def run(self, x: np.ndarray) -> np.ndarray:
-        if x.shape[0] != self._batch:
-            self.interp.resize_tensor_input(self._in, list(x.shape))
-            self.interp.allocate_tensors()
-            self._batch = x.shape[0]
-        self.interp.set_tensor(self._in, x)
-        self.interp.invoke()
-        return self.interp.get_tensor(self._out)
+        """A C-contiguous float32 batch ``(B, obs_dim)`` -> ``(B, act_dim)``, on this thread's batch interpreter."""
+        tls = self._tls
+        interp = getattr(tls, "batch", None)
+        if interp is None:
+            interp = tls.batch = self._new()
+            tls.io = (interp.get_input_details()[0]["index"],
+                      interp.get_output_details()[self._action_pos]["index"])
+            tls.rows = int(interp.get_input_details()[0]["shape"][0])
+        i, o = tls.io
+        if x.shape[0] != tls.rows:
+            interp.resize_tensor_input(i, list(x.shape))
+            interp.allocate_tensors()
+            tls.rows = x.shape[0]
+        interp.set_tensor(i, x)
+        interp.invoke()
+        return interp.get_tensor(o)
+
+    def _make_act1(self):
+        interp = self._new()
+        i = interp.get_input_details()[0]
+        outs = interp.get_output_details()
+        if tuple(i["shape"][:1]) != (1,):
+            interp.resize_tensor_input(i["index"], [1, *i["shape"][1:]])
+            interp.allocate_tensors()
+            outs = interp.get_output_details()
+        # Views stay valid: this interpreter is never resized (LiteRT refuses to while views exist).
+        x0 = interp.tensor(i["index"])()[0]
+        y0 = interp.tensor(outs[self._action_pos]["index"])()[0]
+        c0 = interp.tensor(outs[self._check_pos]["index"])() if self._check_pos is not None else None
+        raw = getattr(interp, "_interpreter", None)
+        if raw is None or not hasattr(raw, "Invoke"):  # the public invoke() refuses while views exist
+            del x0, y0, c0
+            return self._public_act1(interp, i["index"], outs[self._action_pos]["index"])
+        act1 = self._wrap(x0, y0, c0, raw.Invoke)
+        act1._keep = interp
+        return act1
+
+    def _public_act1(self, interp, i: int, o: int):
+        allow, isfinite = self.allow_nonfinite, math.isfinite
+
+        def act1(obs):
+            if not allow and not isfinite(obs.dot(obs)) and not np.isfinite(obs).all():
+                return None
+            interp.set_tensor(i, np.ascontiguousarray(obs)[None])
+            interp.invoke()
+            return interp.get_tensor(o)[0]
+
+        return act1
 
 
 def _read(path: Path) -> bytes:

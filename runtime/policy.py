@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
 
 from runtime.backends import BACKENDS, BackendError, LiteRTBackend, OnnxBackend
 
-SUPPORTED_FORMAT_VERSIONS = (1,)
+SUPPORTED_FORMAT_VERSIONS = (1, 2)  # 1: before digests (read with a warning)
 _F32 = np.dtype(np.float32)
-_isfinite = math.isfinite
-_vdot = np.vdot
 
 
 class LoadError(ValueError):
@@ -35,6 +34,10 @@ class Policy:
     ``(B, *shape)``; any real dtype is converted to float32. Bad input raises ``ValueError`` or
     ``TypeError`` naming the expected and received shape or dtype. NaN or inf observations are
     rejected unless ``allow_nonfinite=True``.
+
+    Threads: a Policy may be shared by any number of threads; each call gets its own correct action
+    on every backend (each thread runs on its own engine binding or interpreter, made on its first
+    call). Every call returns a new array.
     """
 
     def __init__(self, backend, metadata: dict, allow_nonfinite: bool = False, source: str = "<policy>"):
@@ -43,6 +46,9 @@ class Policy:
         self.metadata = dict(metadata)
         self.source = source
         self.allow_nonfinite = bool(allow_nonfinite)
+        backend.allow_nonfinite = self.allow_nonfinite
+        self._act1 = backend.act1
+        self.integrity = "unknown"
         self.observation_space = _box(metadata["observation_space"])
         self.action_space = _box(metadata["action_space"])
         self._obs_shape = tuple(self.observation_space.shape)
@@ -95,10 +101,12 @@ class Policy:
 
     def act(self, obs) -> np.ndarray:
         """Action(s) for one observation ``(obs_dim,)`` -> ``(act_dim,)``, or a batch -> ``(B, act_dim)``."""
-        # Fast path: one contiguous float32 observation of the right shape with finite entries.
-        if (type(obs) is np.ndarray and obs.dtype is _F32 and obs.shape == self._obs_shape
-                and obs.flags.c_contiguous and (self.allow_nonfinite or _isfinite(_vdot(obs, obs)))):
-            return self._run(obs[None])[0]
+        # Fast path: one float32 observation of the right shape, on this thread's bound buffers; the
+        # finiteness check is the graph's own (or the backend's), and None sends a bad one below.
+        if type(obs) is np.ndarray and obs.dtype is _F32 and obs.shape == self._obs_shape:
+            a = self._act1(obs)
+            if a is not None:
+                return a
         x, single = self._prepare(obs)
         out = self._run(x)
         return out[0] if single else out
@@ -143,12 +151,31 @@ def _resolve(path: Path) -> Path:
     return path
 
 
-def load(path, backend: str = "auto", threads: int = 1, allow_nonfinite: bool = False) -> Policy:
+def _check_integrity(engine, meta: dict, source: str, verify: bool) -> str:
+    """The artifact's digest state; an artifact of format 2+ without its digest is refused."""
+    if not verify:
+        warnings.warn(f"{source}: integrity check skipped (verify=False / --no-verify); a corrupted file "
+                      f"would give wrong actions without an error", RuntimeWarning, stacklevel=3)
+        return "unverified"
+    if engine.integrity == "absent":
+        if meta.get("format_version", 1) >= 2:
+            raise LoadError(f"{source} lacks the digest that artifact format {meta['format_version']} carries: "
+                            f"the file was corrupted or modified after export. Re-export it with lac export")
+        warnings.warn(f"{source} is a format-1 artifact without a digest: it cannot be checked for corruption. "
+                      f"Re-export it with this version of lac export", RuntimeWarning, stacklevel=3)
+        return "legacy (no digest)"
+    return engine.integrity
+
+
+def load(path, backend: str = "auto", threads: int = 1, allow_nonfinite: bool = False,
+         verify: bool = True) -> Policy:
     """Load an exported LAC policy.
 
     ``path``: a ``.onnx`` file, a ``.tflite`` file (with its ``.json`` description beside it), or a
     run directory holding ``policy.onnx`` / ``policy.tflite``. ``backend``: ``auto`` (by file type),
-    ``onnxruntime`` or ``litert``. ``threads``: intra-op threads of the engine.
+    ``onnxruntime`` or ``litert``. ``threads``: intra-op threads of the engine. ``verify``: check the
+    artifact's sha256 digest before serving it (a mismatch raises LoadError); ``False`` skips the
+    check with a warning.
     """
     path = _resolve(Path(path))
     if backend == "auto":
@@ -160,11 +187,13 @@ def load(path, backend: str = "auto", threads: int = 1, allow_nonfinite: bool = 
     if backend == "onnxruntime" and path.suffix == ".tflite":
         raise LoadError(f"backend onnxruntime needs a .onnx file, got {path}")
     try:
-        engine = (LiteRTBackend if backend == "litert" else OnnxBackend).from_path(path, threads)
+        engine = (LiteRTBackend if backend == "litert" else OnnxBackend).from_path(path, threads, verify=verify)
     except BackendError as e:
         raise LoadError(str(e)) from None
     meta = _check_metadata(engine.metadata, str(path))
+    integrity = _check_integrity(engine, meta, str(path), verify)
     policy = Policy(engine, meta, allow_nonfinite=allow_nonfinite, source=str(path))
+    policy.integrity = integrity
     # The graph must take and give what the description says.
     probe = np.zeros((1, *policy.observation_space.shape), np.float32)
     try:

@@ -18,9 +18,19 @@ def test_base_install_serves_an_onnx_policy(exported_runs, tmp_path):
         import importlib.util, sys
         import numpy as np
         import lac
-        missing = [m for m in ('jax', 'flax', 'tensorflow', 'optax', 'ogbench') if importlib.util.find_spec(m)]
+        missing = [m for m in ('jax', 'flax', 'tensorflow', 'optax', 'ogbench', 'onnx')
+                   if importlib.util.find_spec(m)]
         assert not missing, f'base install has {{missing}}'
         p = lac.load({str(exported_runs['lac-s']['onnx'])!r})
+        assert p.integrity == 'verified', p.integrity
+        data = bytearray(open({str(exported_runs['lac-s']['onnx'])!r}, 'rb').read())
+        data[len(data) // 2] ^= 0x01  # one bit in the weights
+        open('flipped.onnx', 'wb').write(bytes(data))
+        try:
+            lac.load('flipped.onnx')
+            raise SystemExit('a corrupted ONNX file was served')
+        except lac.LoadError as e:
+            assert 'integrity check' in str(e), e
         a = p.act(np.zeros(55))
         b = p.act(np.zeros((4, 55)))
         assert a.shape == (5,) and b.shape == (4, 5) and a.dtype == np.float32

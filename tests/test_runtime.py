@@ -28,7 +28,7 @@ def test_round_trip_and_parity(exported_runs, preset, fmt):
     paths = exported_runs[preset]
     policy = lac.load(paths[fmt])
     meta = policy.metadata
-    assert meta["format_version"] == 1 and meta["artifact"] == fmt
+    assert meta["format_version"] == 2 and meta["artifact"] == fmt and policy.integrity == "verified"
     assert meta["env_id"] == "puzzle-3x3-singletask-task1-v0" and meta["training_step"] == 30
     assert meta["actor_hidden"] == ([256, 256] if preset == "lac-s" else [512] * 4)
     assert len(meta["checkpoint_sha256"]) == 64
@@ -127,11 +127,19 @@ def test_nonfinite_can_be_allowed(exported_runs):
 
 
 def _rewrite_metadata(src, dst, change):
+    """A validly sealed artifact whose description was changed (as a buggy exporter might write it)."""
+    from runtime.integrity import ONNX_DIGEST_KEY, seal_onnx
+
     model = onnx.load(str(src))
     meta = json.loads(model.metadata_props[0].value)
     change(meta)
     model.metadata_props[0].value = json.dumps(meta)
-    onnx.save(model, str(dst))
+    keep = [(e.key, e.value) for e in model.metadata_props if e.key != ONNX_DIGEST_KEY]
+    del model.metadata_props[:]
+    for k, v in keep:
+        entry = model.metadata_props.add()
+        entry.key, entry.value = k, v
+    dst.write_bytes(seal_onnx(model.SerializeToString()))
 
 
 def test_bad_files_are_clear_errors(exported_runs, tmp_path):
@@ -225,3 +233,57 @@ def test_act_property(exported_runs, batch, dtype, scale, seed, wrong):
     assert np.all(a >= -1.0) and np.all(a <= 1.0)
     if batch is not None:  # a batch gives the same actions as one call per row
         np.testing.assert_allclose(a, np.stack([p.act(row) for row in x]), atol=1e-6)
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "tflite"])
+def test_a_policy_shared_by_threads_gives_each_call_its_own_action(exported_runs, fmt):
+    import threading
+
+    p = lac.load(exported_runs["lac-s"][fmt])
+    x = np.random.default_rng(5).normal(size=(64, 55)).astype(np.float32)
+    serial_single = np.stack([p.act(row) for row in x])
+    serial_batch = {b: p.act(x[:b]) for b in (3, 17)}
+    errors, wrong = [], []
+
+    def worker(k):
+        try:
+            for i in range(1500):
+                j = (i * 13 + k * 7) % 64
+                if i % 50 == 0:  # batches too, of sizes that resize this thread's interpreter
+                    b = 3 if (i // 50 + k) % 2 else 17
+                    if not np.array_equal(p.act(x[:b]), serial_batch[b]):
+                        wrong.append(("batch", b))
+                elif not np.array_equal(p.act(x[j]), serial_single[j]):
+                    wrong.append(("single", j))
+        except Exception as e:  # a crash in a thread must fail the test, not vanish
+            errors.append(repr(e))
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == [] and wrong == []
+    a = p.act(x[0])
+    a[:] = 7.0  # the caller owns the returned array; the next call is unaffected
+    np.testing.assert_array_equal(p.act(x[0]), serial_single[0])
+
+
+@pytest.mark.parametrize("fmt", ["onnx", "tflite"])
+def test_nonfinite_input_is_refused_on_every_backend(exported_runs, fmt):
+    p = lac.load(exported_runs["lac-s"][fmt])
+    for value in (np.nan, np.inf, -np.inf):
+        for pos in (0, 27, 54):
+            x = np.zeros(55, np.float32)
+            x[pos] = value
+            with pytest.raises(ValueError, match=rf"NaN or inf \(first at index \[{pos}\]\)"):
+                p.act(x)
+            batch = np.zeros((4, 55), np.float32)
+            batch[2, pos] = value
+            with pytest.raises(ValueError, match="NaN or inf"):
+                p.act(batch)
+    big = np.full(55, 3e38, np.float32)  # finite, though x.x overflows: served
+    assert p.act(big).shape == (5,)
+    assert p.act(np.zeros(55, np.float32)[::1]).shape == (5,)
+    strided = np.zeros((55, 2), np.float32)[:, 0]  # a non-contiguous view
+    np.testing.assert_array_equal(p.act(strided), p.act(np.zeros(55, np.float32)))

@@ -124,7 +124,7 @@ def test_resume_with_only_unreadable_checkpoints_is_an_error_not_a_restart(tmp_p
     for p in checkpoint.list_checkpoints(run_dir / "checkpoints"):
         p.write_bytes(p.read_bytes()[:100])
     before = (run_dir / "metrics.jsonl").read_text()
-    with pytest.raises(checkpoint.CheckpointError, match="can be loaded"):
+    with pytest.raises(checkpoint.CheckpointError, match="truncated or corrupted"):
         train(run_dir=run_dir, resume=True, steps=40, log=lambda *_: None)
     assert (run_dir / "metrics.jsonl").read_text() == before  # nothing was wiped
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import warnings
 import zipfile
 from pathlib import Path
 
@@ -46,6 +45,37 @@ def check_file(path: Path) -> dict[str, tuple]:
     return shapes
 
 
+def verify_digests(train_path: Path, val_path: Path) -> str:
+    """Check generated files against the sha256 digests their provenance recorded.
+
+    Returns ``"verified"``, or ``"no provenance"`` for files without one (official OGBench files;
+    their zip CRCs are still checked by :func:`check_file`). A mismatch is a DatasetError.
+    """
+    from runtime.integrity import sha256_file
+
+    prov_path = provenance_path(train_path)
+    if not prov_path.exists():
+        return "no provenance"
+    try:
+        prov = json.loads(prov_path.read_text())
+        recorded = {name: rec["sha256"] for name, rec in prov["files"].items()}
+    except (ValueError, KeyError, TypeError, AttributeError) as e:
+        raise DatasetError(f"{prov_path} is corrupted ({type(e).__name__}: {e}); regenerate the dataset "
+                           f"(lac data generate ... --overwrite) or delete the provenance file if the data "
+                           f"files are official OGBench ones") from e
+    for path in (train_path, val_path):
+        if path.name not in recorded:
+            raise DatasetError(f"{prov_path} records no digest for {path.name}; regenerate the dataset "
+                               f"(lac data generate ... --overwrite)")
+        actual = sha256_file(path)
+        if actual != recorded[path.name]:
+            raise DatasetError(f"{path} failed its integrity check: sha256 {actual[:12]}... does not match "
+                               f"{recorded[path.name][:12]}... recorded in {prov_path.name} when it was generated. "
+                               f"The file is corrupted or was replaced: regenerate it (lac data generate "
+                               f"... --overwrite) or copy it again")
+    return "verified"
+
+
 def ensure_files(name: DatasetName, data_dir=None, generate_missing: bool = False, **gen_kwargs) -> tuple[Path, Path]:
     """Return the ``(train, val)`` files, generating them if allowed and possible; else a clear error."""
     train, val = dataset_files(name, data_dir)
@@ -75,15 +105,18 @@ def load_singletask(dataset: str, data_dir=None, *, generate_missing: bool = Fal
             f"{name.singletask_name!r}"
         )
     train_path, val_path = ensure_files(name, data_dir, generate_missing, **gen_kwargs)
+    verify_digests(train_path, val_path)
     for p in (train_path, val_path):
         check_file(p)
     import ogbench
 
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    from lac.evaluate import fix_action_space, quiet_env_construction
+
+    with quiet_env_construction():
         env, train, val = ogbench.make_env_and_datasets(
             name.singletask_name, dataset_path=str(train_path), compact_dataset=True
         )
+    env = fix_action_space(env)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
     for split, d, path in (("train", train, train_path), ("val", val, val_path)):
