@@ -134,11 +134,12 @@ def input_names(example_inputs: tuple) -> list[str]:
     return ["observation", "noise"][: len(example_inputs)]
 
 
-def to_onnx_bytes(fn: Callable, example_inputs: tuple, opset: int = 17) -> bytes:
-    """Export a reference graph with the same exporter as LAC actors."""
+def to_onnx_bytes(fn: Callable, example_inputs: tuple, opset: int = 20) -> bytes:
+    """Export a reference graph with the same exporter and opset as LAC actors (one Gelu node per layer)."""
     return onnx_from_jax(fn, [x.shape for x in example_inputs], input_names(example_inputs), opset=opset,
                          model_name="reference_actor")
 
 
 def to_tflite_bytes(fn: Callable, example_inputs: tuple) -> bytes:
+    """Static shapes (batch 1 under the protocol), as LAC's own TFLite artifacts."""
     return tflite_from_jax(fn, [x.shape for x in example_inputs], input_names(example_inputs))

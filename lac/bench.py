@@ -41,9 +41,13 @@ def _artifact_entry(path: Path) -> dict:
     meta = policy.metadata
     preset = str(meta.get("preset", "lac"))
     name = {"lac-s": "LAC-S", "lac-l": "LAC-L"}.get(preset, f"LAC ({preset})")
+    precision = meta.get("precision", "float32")
+    if precision != "float32":
+        name += f" {precision}"
     hidden = meta.get("actor_hidden", [])
     entry = {"method": name, "actor": f"Det. [{hidden[0]}]x{len(hidden)}" if hidden else "Det.",
-             "source": str(policy.source), "artifact": meta["artifact"], "preset": preset,
+             "source": str(policy.source), "artifact": meta["artifact"], "preset": preset, "precision": precision,
+             "bytes": Path(policy.source).stat().st_size,
              "env_id": meta.get("env_id"), "training_step": meta.get("training_step"),
              "obs_dim": int(policy.observation_space.shape[0])}
     summary = Path(policy.source).parent / "summary.json"
@@ -140,13 +144,15 @@ def _make_call(entry, fn, inputs, backend, protocol: Protocol, ref):
 
 
 def markdown_table(doc: dict) -> str:
-    rows = ["| Method | Actor (inference) | Backend | Mean (ms) | p50 | p90 | p99 | Speed-up vs LAC-S | Source |",
-            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | --- |"]
+    rows = ["| Method | Actor (inference) | Backend | Mean (ms) | p50 | p90 | p99 | Speed-up vs LAC-S | Size (KiB) "
+            "| Source |",
+            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
     for r in doc["results"]:
         sp = r.get("speedup_vs_lac_s")
-        src = "artifact" if "artifact" in r else "reference"
+        src = f"artifact ({r.get('precision', 'float32')})" if "artifact" in r else "reference"
+        size = f"{r['bytes'] / 1024:.1f}" if "bytes" in r else ""
         rows.append(f"| {r['method']} | {r['actor']} | {r['backend']} | {r['mean_ms']:.4f} | {r['p50_ms']:.4f} | "
-                    f"{r['p90_ms']:.4f} | {r['p99_ms']:.4f} | {'' if sp is None else f'{sp:.2f}x'} | {src} |")
+                    f"{r['p90_ms']:.4f} | {r['p99_ms']:.4f} | {'' if sp is None else f'{sp:.2f}x'} | {size} | {src} |")
     p = doc["protocol"]
     m = doc["machine"]
     rows.append("")

@@ -107,9 +107,11 @@ class Policy:
             a = self._act1(obs)
             if a is not None:
                 return a
-        x, single = self._prepare(obs)
-        out = self._run(x)
-        return out[0] if single else out
+        x, single = self._prepare(obs)  # converted and checked (raises on bad input)
+        if single:  # already checked: the bound path serves it (None cannot come back for checked input)
+            a = self._act1(x[0])
+            return a if a is not None else self._run(x)[0]
+        return self._run(x)
 
     __call__ = act
 

@@ -92,3 +92,18 @@ def test_jax_backend_runs_the_same_graphs():
                       hidden=(32,), progress=False)
     assert {r["method"] for r in doc["results"]} == {"FQL", "LAC-S", "LAC-L"}
     assert all(r["backend"] == "jax" and r["mean_ms"] > 0 for r in doc["results"])
+
+
+def test_int8_artifact_is_timed_next_to_float_with_its_size(exported_runs, tmp_path):
+    from export.artifact import export_policy
+
+    run_dir = exported_runs["lac-s"]["run_dir"]
+    int8, _ = export_policy(run_dir, "onnx", out=tmp_path / "p.int8.onnx", quantize="int8", gate_episodes=1)
+    doc = run_latency([exported_runs["lac-s"]["onnx"], int8], baselines="none", backends=("onnxruntime",),
+                      protocol=Protocol(warmup=2, iters=20), progress=False)
+    rows = {r["method"]: r for r in doc["results"] if "artifact" in r}
+    assert set(rows) == {"LAC (tiny)", "LAC (tiny) int8"}
+    assert rows["LAC (tiny) int8"]["precision"] == "int8" and rows["LAC (tiny)"]["precision"] == "float32"
+    assert rows["LAC (tiny) int8"]["bytes"] < rows["LAC (tiny)"]["bytes"] / 2
+    table = markdown_table(doc)
+    assert "artifact (int8)" in table and f"{rows['LAC (tiny) int8']['bytes'] / 1024:.1f}" in table
