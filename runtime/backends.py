@@ -258,14 +258,16 @@ class LiteRTBackend(_PerThread):
             interp.resize_tensor_input(i["index"], [1, *i["shape"][1:]])
             interp.allocate_tensors()
             outs = interp.get_output_details()
+        raw = getattr(interp, "_interpreter", None)
+        dynamic = -1 in list(i.get("shape_signature", [1]))  # format-1 artifacts: polymorphic batch
+        if dynamic or raw is None or not hasattr(raw, "Invoke"):
+            # A polymorphic graph may reallocate its tensors on any invoke, so no views are held on
+            # it; and the public invoke() refuses to run while views exist.
+            return self._public_act1(interp, i["index"], outs[self._action_pos]["index"])
         # Views stay valid: this interpreter is never resized (LiteRT refuses to while views exist).
         x0 = interp.tensor(i["index"])()[0]
         y0 = interp.tensor(outs[self._action_pos]["index"])()[0]
         c0 = interp.tensor(outs[self._check_pos]["index"])() if self._check_pos is not None else None
-        raw = getattr(interp, "_interpreter", None)
-        if raw is None or not hasattr(raw, "Invoke"):  # the public invoke() refuses while views exist
-            del x0, y0, c0
-            return self._public_act1(interp, i["index"], outs[self._action_pos]["index"])
         act1 = self._wrap(x0, y0, c0, raw.Invoke)
         act1._keep = interp
         return act1

@@ -212,3 +212,18 @@ def test_a_corrupted_dataset_is_refused_before_training(tiny_data_dir, tmp_path)
     train.write_bytes(bytes(data))
     with pytest.raises(DatasetError, match="failed its integrity check"):
         load_singletask("puzzle-3x3-play-singletask-task1-v0", tmp_path, make_env=False)
+
+
+def test_a_format_1_artifact_without_digest_loads_with_a_warning(exported_runs, tmp_path):
+    import onnx
+
+    model = onnx.load(str(exported_runs["lac-s"]["onnx"]))
+    meta = json.loads(model.metadata_props[0].value)
+    meta["format_version"] = 1
+    model.metadata_props[0].value = json.dumps(meta)
+    del model.metadata_props[1]  # the digest entry
+    (tmp_path / "v1.onnx").write_bytes(model.SerializeToString())
+    with pytest.warns(RuntimeWarning, match="format-1 artifact without a digest"):
+        p = lac.load(tmp_path / "v1.onnx")
+    assert p.integrity == "legacy (no digest)"
+    np.testing.assert_array_equal(p.act(np.ones(55)), lac.load(exported_runs["lac-s"]["onnx"]).act(np.ones(55)))
