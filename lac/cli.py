@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def _add_data(sub) -> None:
@@ -323,12 +324,43 @@ def _run_demo(args) -> int:
     return 0
 
 
+def _add_sweep(sub) -> None:
+    p = sub.add_parser("sweep", help="run a spec's cross product of runs (local processes or Ray), resumably",
+                       description="Run every cell of SPEC (a TOML file: envs x presets x [grid] overrides x seeds, "
+                                   "[set] fields for all) as an ordinary run directory under the sweep directory. "
+                                   "Running it again skips finished runs, resumes interrupted ones from their "
+                                   "checkpoints and retries failed ones; one failing run never stops the others.")
+    p.add_argument("spec")
+    p.add_argument("--dir", default=None, help="sweep directory (default sweeps/<spec name>)")
+    p.add_argument("--engine", default="local", choices=["local", "ray"])
+    p.add_argument("--jobs", type=int, default=None, help="local: concurrent runs (default cores / cpus-per-run)")
+    p.add_argument("--cpus-per-run", type=int, default=None, help="cores per run (default 1, local: cores / jobs)")
+    p.add_argument("--gpus-per-run", type=float, default=0.0, help="ray: GPUs per run (default 0)")
+    p.add_argument("--address", default=None, help="ray: cluster address (auto, ray://host:10001; default: a "
+                                                   "local Ray instance)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def _run_sweep(args) -> int:
+    from lac.sweep import read_spec, run_sweep
+
+    spec, _ = read_spec(args.spec)
+    sweep_dir = args.dir or str(Path("sweeps") / str(spec.get("name") or Path(args.spec).stem))
+    result = run_sweep(args.spec, sweep_dir, engine=args.engine, jobs=args.jobs, cpus_per_run=args.cpus_per_run,
+                       gpus_per_run=args.gpus_per_run, address=args.address, progress=not args.no_progress)
+    print(f"report: lac report {sweep_dir}")
+    return 1 if result["failed"] else 0
+
+
 def _add_report(sub) -> None:
     p = sub.add_parser("report", help="turn run directories into a results table and a learning-curve figure",
-                       description="Collect run directories into a Markdown (and JSON) table of success at given "
-                                   "steps and the final score, with the command that reproduces each run, and "
-                                   "draw their learning curves.")
-    p.add_argument("run_dirs", nargs="+")
+                       description="Collect run directories (or sweep directories) into a Markdown (and JSON) "
+                                   "table of success at given steps and the final score, with the command that "
+                                   "reproduces each run, and draw their learning curves. For a sweep, the paper's "
+                                   "table shapes come first (Table 2: mean +- std over seeds per task and "
+                                   "environment; Table 3: configurations against the first; per-seed scores) "
+                                   "and the figure has seed bands.")
+    p.add_argument("run_dirs", nargs="+", metavar="DIR", help="run directories or sweep directories")
     p.add_argument("--at", default="10000,20000", help="steps to report success at (default 10000,20000)")
     p.add_argument("--markdown", default=None, metavar="OUT")
     p.add_argument("--json", default=None, metavar="OUT")
@@ -341,16 +373,32 @@ def _run_report(args) -> int:
     from lac.atomic import atomic_write_text
 
     at = tuple(int(x) for x in args.at.split(","))
-    rows = report.collect(args.run_dirs, at)
+    run_dirs, specs = report.expand_run_dirs(args.run_dirs)
+    if not run_dirs:
+        from lac.errors import UserError
+
+        raise UserError(f"no run directories in {' '.join(args.run_dirs)} (a sweep that has not started a run?)")
+    rows = report.collect(run_dirs, at)
     text = report.markdown(rows, at)
+    if specs:  # a sweep: the paper's table shapes first
+        text = report.sweep_markdown(rows, specs) + "\n" + text
     print(text)
     if args.markdown:
         atomic_write_text(args.markdown, text)
     if args.json:
         payload = {"runs": rows, "seed_means": report.seed_means(rows, at)}
+        if specs:
+            tables = report.sweep_tables(rows)
+            payload["tables"] = {"methods": tables["methods"],
+                                 "cells": [{"environment": e, "task": t, "method": m, **c}
+                                           for (e, t, m), c in tables["cells"].items()],
+                                 "env_means": [{"environment": e, "method": m, "mean": v}
+                                               for (e, m), v in tables["env_means"].items()],
+                                 "specs": specs}
         atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")
     if args.plot:
-        print(f"wrote {report.plot(rows, args.plot, title=args.title)}")
+        draw = report.plot_seed_bands if specs else report.plot
+        print(f"wrote {draw(rows, args.plot, title=args.title)}")
     return 0
 
 
@@ -359,6 +407,7 @@ COMMANDS = {
     "train": (_add_train, _run_train),
     "eval": (_add_eval, _run_eval),
     "export": (_add_export, _run_export),
+    "sweep": (_add_sweep, _run_sweep),
     "bench": (_add_bench, _run_bench),
     "report": (_add_report, _run_report),
     "demo": (_add_demo, _run_demo),

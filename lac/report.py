@@ -81,6 +81,7 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "success_at": {str(s): (100 * by_step[s]["success"] if s in by_step else None) for s in at},
             "score": None if not evals else 100 * final_score(evals),
             "evals": [(e["step"], 100 * e["success"]) for e in evals],
+            "return_mean": None if not evals else sum(e.get("return_mean", 0.0) for e in evals[-3:]) / len(evals[-3:]),
             "last_logs": _last_logs(metrics),
             "command": reproduce_command(cfg, d),
             "configuration": configuration_key(cfg),
@@ -202,4 +203,184 @@ def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
     return Path(out)
 
 
-__all__ = ["collect", "configuration_key", "markdown", "plot", "reproduce_command", "seed_means"]
+# ---- sweeps: the paper's table shapes ------------------------------------------------------------
+
+def expand_run_dirs(paths) -> tuple[list[Path], list[str]]:
+    """Run directories from run directories and sweep directories; and the sweep specs met (their text)."""
+    from lac.sweep import is_sweep_dir, load_cells
+
+    dirs, specs = [], []
+    for p in map(Path, paths):
+        if is_sweep_dir(p):
+            specs.append((p / "spec.toml").read_text() if (p / "spec.toml").exists() else "")
+            dirs += [p / "runs" / c.name for c in load_cells(p) if (p / "runs" / c.name / "config.json").exists()]
+        else:
+            dirs.append(p)
+    return dirs, specs
+
+
+def _env_task(env: str) -> tuple[str, str]:
+    """``puzzle-3x3-play-singletask-task1-v0`` -> ``("puzzle-3x3-play", "task1")``."""
+    base = env.replace("-singletask", "")
+    parts = base.rsplit("-", 2)
+    if len(parts) == 3 and parts[1].startswith("task"):
+        return parts[0], parts[1]
+    return base, "default"
+
+
+def method_label(cfg: Config) -> str:
+    """The preset plus every learning field that differs from it (what a table column is)."""
+    base = make_config(cfg.preset, env=cfg.env)
+    diffs = [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
+             if f.name not in _NOT_CONFIGURATION | {"env", "preset", "eval_every", "eval_episodes"}
+             and getattr(cfg, f.name) != getattr(base, f.name)]
+    return cfg.preset + (f" ({', '.join(diffs)})" if diffs else "")
+
+
+def _stats(values: list[float]) -> dict:
+    import numpy as np
+
+    a = np.asarray(values, float)
+    return {"mean": float(a.mean()), "std": float(a.std(ddof=0)), "n": int(len(a))} if len(a) else \
+        {"mean": None, "std": None, "n": 0}
+
+
+def sweep_tables(rows: list[dict]) -> dict:
+    """Table 2 (environment/task rows x method columns, mean +- std over seeds), Table 3 (methods against
+    the first, per environment) and per-seed scores. Unfinished runs are counted out and marked."""
+    for r in rows:
+        r.setdefault("method", method_label(load_config(Path(r["run_dir"]))))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    tasks = list(dict.fromkeys(_env_task(r["env"]) for r in rows))
+    cells = {}
+    for env, task in tasks:
+        for m in methods:
+            members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["method"] == m]
+            if not members:
+                continue
+            finished = [r for r in members if r["steps_done"] >= r["steps_planned"]]
+            scored = [r for r in finished if r["score"] is not None]
+            cells[(env, task, m)] = {
+                **_stats([r["score"] for r in scored]), "seeds": len(members), "finished": len(finished),
+                "per_seed": {str(r["seed"]): (r["score"] if r in finished else None) for r in members},
+                "unfinished": {str(r["seed"]): r["steps_done"] for r in members if r not in finished},
+                "mean_return": _stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])["mean"],
+            }
+    envs = list(dict.fromkeys(e for e, _ in tasks))
+    env_means = {}
+    for env in envs:
+        for m in methods:
+            per_task = [cells[(e, t, m)]["mean"] for e, t in tasks if e == env and (e, t, m) in cells]
+            if per_task and all(v is not None for v in per_task):
+                env_means[(env, m)] = sum(per_task) / len(per_task)
+    return {"methods": methods, "tasks": tasks, "cells": cells, "env_means": env_means}
+
+
+def _cell_text(c: dict | None, bold: bool = False) -> str:
+    if c is None:
+        return ""
+    if c["mean"] is None:
+        text = "unfinished" if c["finished"] < c["seeds"] else "no evaluations"
+    else:
+        text = f"{c['mean']:.1f} ± {c['std']:.1f}"
+        if bold:
+            text = f"**{text}**"
+    if c["finished"] < c["seeds"]:
+        text += f" ({c['finished']}/{c['seeds']} seeds done)"
+    return text
+
+
+def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
+    t = sweep_tables(rows)
+    methods, tasks, cells = t["methods"], t["tasks"], t["cells"]
+    out = ["Table 2 shape: score (success %, mean of the last three evaluations) as mean ± std over seeds; "
+           "best per row in bold; runs that have not reached their planned steps are left out and counted.", ""]
+    out += ["| environment | task | " + " | ".join(methods) + " |", "|" + " --- |" * (len(methods) + 2)]
+    for env in dict.fromkeys(e for e, _ in tasks):
+        for e, task in (x for x in tasks if x[0] == env):
+            means = [cells.get((e, task, m), {}).get("mean") for m in methods]
+            best = max((v for v in means if v is not None), default=None)
+            out.append(f"| {e} | {task} | " + " | ".join(
+                _cell_text(cells.get((e, task, m)), bold=best is not None and means[i] == best and len(methods) > 1)
+                for i, m in enumerate(methods)) + " |")
+        if sum(1 for x in tasks if x[0] == env) > 1:
+            out.append(f"| {env} | **mean** | " + " | ".join(
+                f"{t['env_means'][(env, m)]:.1f}" if (env, m) in t["env_means"] else "" for m in methods) + " |")
+    out.append("")
+    if len(methods) > 1:
+        ref = methods[0]
+        out += [f"Table 3 shape: each configuration against `{ref}` (the spec's first), per task.", ""]
+        out += ["| environment | task | configuration | score | Δ vs first |", "| --- | --- | --- | --- | --- |"]
+        for e, task in tasks:
+            base = cells.get((e, task, ref), {}).get("mean")
+            for m in methods:
+                c = cells.get((e, task, m))
+                if c is None:
+                    continue
+                delta = "" if m == ref or c["mean"] is None or base is None else f"{c['mean'] - base:+.1f}"
+                out.append(f"| {e} | {task} | {m} | {_cell_text(c)} | {delta} |")
+        out.append("")
+    out += ["Per seed (score %; a run short of its planned steps shows `step N`; mean return of the last three "
+            "evaluations, over finished seeds):", ""]
+    seeds = sorted({s for c in cells.values() for s in c["per_seed"]}, key=int)
+    out += ["| environment | task | configuration | " + " | ".join(f"seed {s}" for s in seeds) +
+            " | mean return |", "|" + " --- |" * (len(seeds) + 4)]
+    for (e, task, m), c in cells.items():
+        vals = []
+        for s in seeds:
+            if s in c["unfinished"]:
+                vals.append(f"step {c['unfinished'][s]}")
+            elif c["per_seed"].get(s) is not None:
+                vals.append(f"{c['per_seed'][s]:.1f}")
+            else:
+                vals.append("—" if s in c["per_seed"] else "")
+        mr = "" if c["mean_return"] is None else f"{c['mean_return']:.1f}"
+        out.append(f"| {e} | {task} | {m} | " + " | ".join(vals) + f" | {mr} |")
+    out.append("")
+    if specs:
+        out += ["Reproduce: `lac sweep SPEC` with the spec", ""]
+        for text in specs:
+            out += ["```toml", text.rstrip(), "```", ""]
+    return "\n".join(out) + "\n"
+
+
+def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Path:
+    """One panel per task; per configuration the mean success over seeds with a ± std band."""
+    import matplotlib
+    import numpy as np
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = sweep_tables(rows)
+    if not any(r["evals"] for r in rows):
+        raise UserError("no run has an evaluation yet; nothing to plot")
+    n = len(t["tasks"])
+    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
+    for ax, (env, task) in zip(axes[0], t["tasks"]):
+        for m in t["methods"]:
+            members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["method"] == m and r["evals"]]
+            if not members:
+                continue
+            steps = sorted({s for r in members for s, _ in r["evals"]})
+            mean, std = [], []
+            for s in steps:
+                v = [dict(r["evals"])[s] for r in members if s in dict(r["evals"])]
+                mean.append(np.mean(v))
+                std.append(np.std(v))
+            mean, std = np.array(mean), np.array(std)
+            line, = ax.plot(steps, mean, "o-", label=f"{m} ({len(members)} seeds)")
+            ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
+        ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=f"{env} {task}")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return Path(out)
+
+
+__all__ = ["collect", "configuration_key", "expand_run_dirs", "markdown", "plot", "plot_seed_bands",
+           "reproduce_command", "seed_means", "sweep_markdown", "sweep_tables"]

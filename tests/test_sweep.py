@@ -1,0 +1,176 @@
+"""Sweeps: a spec's cross product as run directories, resumable, idempotent, on local processes and Ray."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from lac import report
+from lac.sweep import SweepSpecError, expand, load_cells, run_sweep
+
+ENV = "puzzle-3x3-play-singletask-task1-v0"
+
+
+def write_spec(path, data_dir, grid="n_step = [1, 4]", seeds="[0, 1]", extra=""):
+    path.write_text(f"""
+name = "t"
+envs = ["{ENV}"]
+presets = ["tiny"]
+seeds = {seeds}
+retries = 1
+{extra}
+[set]
+steps = 30
+data_dir = "{data_dir}"
+eval_every = 30
+eval_episodes = 1
+log_every = 10
+checkpoint_every = 10
+batch_size = 32
+[grid]
+{grid}
+""")
+    return path
+
+
+def table_from_summaries(sweep_dir):
+    """Per configuration, straight from the runs' summary.json files: score mean and std over seeds, and the
+    mean return of the last three evaluations (the tiny runs solve nothing, so returns carry the signal)."""
+    scores, returns = {}, {}
+    for cell in load_cells(sweep_dir):
+        summary = json.loads((sweep_dir / "runs" / cell.name / "summary.json").read_text())
+        key = cell.name.rsplit("-s", 1)[0]
+        scores.setdefault(key, []).append(100 * summary["score"])
+        returns.setdefault(key, []).append(np.mean([e["return_mean"] for e in summary["evals"][-3:]]))
+    out = {}
+    for k in scores:
+        out[f"{k} mean"], out[f"{k} std"] = float(np.mean(scores[k])), float(np.std(scores[k]))
+        out[f"{k} return"] = float(np.mean(returns[k]))
+    return out
+
+
+def table_from_report(sweep_dir):
+    dirs, _ = report.expand_run_dirs([sweep_dir])
+    t = report.sweep_tables(report.collect(dirs))
+    by_method = {m: c for (_, _, m), c in t["cells"].items()}
+    names = {c.name.rsplit("-s", 1)[0]: c for c in load_cells(sweep_dir)}
+    out = {}
+    for key, cell in names.items():
+        from lac.config import Config
+
+        c = by_method[report.method_label(Config.from_dict(cell.config))]
+        out[f"{key} mean"], out[f"{key} std"], out[f"{key} return"] = c["mean"], c["std"], c["mean_return"]
+    return out
+
+
+def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir, tmp_path):
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir)
+    sweep_dir = tmp_path / "sweep"
+    result = run_sweep(spec, sweep_dir, jobs=2, progress=False, log=lambda *_: None)
+    assert sorted(result["done"]) == sorted(c.name for c in load_cells(sweep_dir)) and not result["failed"]
+    assert len(result["done"]) == 4 and {c.config["n_step"] for c in load_cells(sweep_dir)} == {1, 4}
+    stamps = {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*/checkpoints/*.msgpack")}
+    again = run_sweep(spec, sweep_dir, progress=False, log=lambda *_: None)
+    assert sorted(again["skipped"]) == sorted(result["done"])
+    assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*/checkpoints/*.msgpack")} == stamps
+    assert table_from_report(sweep_dir) == pytest.approx(table_from_summaries(sweep_dir))
+    text = report.sweep_markdown(report.collect(report.expand_run_dirs([sweep_dir])[0]), ["spec"])
+    assert "Table 2 shape" in text and "Table 3 shape" in text and "seed 1" in text
+
+
+def test_ray_engine(tiny_data_dir, tmp_path):
+    ray = pytest.importorskip("ray")  # the dev extra installs it, so CI runs this
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, seeds="[0]")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        result = run_sweep(spec, tmp_path / "sweep", engine="ray", progress=False, log=lambda *_: None)
+    finally:
+        ray.shutdown()
+    assert len(result["done"]) == 2 and not result["failed"]
+    for name in result["done"]:
+        summary = json.loads((tmp_path / "sweep" / "runs" / name / "summary.json").read_text())
+        assert summary["steps"] == 30 and summary["score"] is not None
+
+
+def _pids_of(pattern):
+    r = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True)
+    return [int(p) for p in r.stdout.split()]
+
+
+def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, grid="steps = [30, 300]", seeds="[0, 1]")
+    sweep_dir = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(sweep_dir), "--jobs", "2",
+           "--no-progress"]
+    driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    long_runs = [f"task1-tiny-steps300-s{s}" for s in (0, 1)]
+    deadline = time.time() + 300
+    # wait until both short runs finished and a long one has written a checkpoint
+    while time.time() < deadline:
+        short_done = all((sweep_dir / "runs" / f"puzzle-3x3-task1-tiny-steps30-s{s}" / "summary.json").exists()
+                         for s in (0, 1))
+        ckpts = list(sweep_dir.glob("runs/*steps300*/checkpoints/ckpt_*.msgpack"))
+        if short_done and ckpts:
+            break
+        time.sleep(0.2)
+    assert short_done and ckpts, "the sweep did not get going"
+    finished = {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30*/summary.json")}
+    victims = [p for name in long_runs for p in _pids_of(f"lac.sweep _cell {sweep_dir} puzzle-3x3-{name}")]
+    assert victims
+    os.kill(victims[0], signal.SIGKILL)  # one run dies...
+    time.sleep(1.0)
+    os.killpg(driver.pid, signal.SIGKILL)  # ...then the driver
+    driver.wait()
+    time.sleep(1.0)
+    assert _pids_of(f"lac.sweep _cell {sweep_dir}") == []  # no orphan trains on
+    result = run_sweep(spec, sweep_dir, jobs=2, progress=False, log=lambda *_: None)
+    assert len(result["done"]) == 4 and not result["failed"]
+    assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30*/summary.json")} == finished
+    for name in long_runs:
+        summary = json.loads((sweep_dir / "runs" / f"puzzle-3x3-{name}" / "summary.json").read_text())
+        assert summary["steps"] == 300
+    assert table_from_report(sweep_dir) == pytest.approx(table_from_summaries(sweep_dir))
+
+
+def test_a_failing_run_is_reported_and_the_others_finish(tiny_data_dir, tmp_path):
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, seeds="[0]",
+                      grid=f'data_dir = ["{tiny_data_dir}", "{tmp_path / "nowhere"}"]')
+    result = run_sweep(spec, tmp_path / "sweep", progress=False, log=lambda *_: None)
+    assert len(result["done"]) == 1 and len(result["failed"]) == 1
+    (name, error), = result["failed"].items()
+    assert "nowhere" in name and "is not in" in error  # the dataset error, from the run's log
+    status = json.loads((tmp_path / "sweep" / "status.json").read_text())
+    assert status[name]["attempts"] == 2 and status[name]["state"] == "failed"  # retried once
+    r = subprocess.run([sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(tmp_path / "sweep"),
+                        "--no-progress"], capture_output=True, text=True)
+    assert r.returncode == 1 and "1 failed" in r.stdout and "is not in" in r.stdout
+
+
+@pytest.mark.parametrize("spec, match", [
+    ({"envs": [ENV], "set": {"n_stepp": 4}}, "n_stepp: not a Config field"),
+    ({"envs": [ENV], "grid": {"n_step": [0, 4]}}, "n_step must be >= 1"),
+    ({"envs": [ENV], "seeds": []}, "cross product is empty"),
+    ({"envs": [ENV], "grid": {"n_step": []}}, "non-empty list"),
+    ({"envs": [ENV], "set": {"seed": 3}}, "'seeds' list"),
+    ({"envs": [ENV], "steps": 10}, "unknown spec keys"),
+    ({"envs": ["nope-v0"]}, "unknown dataset"),
+    ({"presets": ["lac-s"]}, "needs 'envs'"),
+    ({"envs": [ENV], "presets": ["lac-xl"]}, "unknown preset"),
+    ({"envs": [ENV], "retries": -1}, "retries"),
+])
+def test_spec_errors_are_clear_before_any_run(spec, match):
+    with pytest.raises(SweepSpecError, match=match):
+        expand(spec)
+
+
+def test_spec_error_from_the_cli_starts_nothing(tmp_path):
+    (tmp_path / "bad.toml").write_text(f'envs = ["{ENV}"]\n[grid]\ncritic = ["resmlp", "transformer"]\n')
+    r = subprocess.run([sys.executable, "-m", "lac.cli", "sweep", str(tmp_path / "bad.toml"), "--dir",
+                        str(tmp_path / "sw")], capture_output=True, text=True)
+    assert r.returncode == 2 and "critic must be resmlp or mlp" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "sw").exists()
