@@ -263,20 +263,27 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     return 0
 
 
-def _die_with_parent() -> None:
-    """Child of the local engine: receive SIGKILL when the driver dies (Linux), so no orphan trains on."""
+def die_with_parent(parent: int) -> None:
+    """In a run started by the local engine: get SIGKILL when the driver dies (Linux), so no orphan trains on.
+
+    Set by the child itself (no ``preexec_fn`` in a threaded driver); if the driver died before this
+    line, the parent is no longer ``parent`` and the run stops at once.
+    """
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    os.setsid()
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:
+        os._exit(1)
 
 
-def cell_command(sweep_dir, name: str, cpus: list[int] | None = None) -> list[str]:
+def cell_command(sweep_dir, name: str, cpus: list[int] | None = None, parent: int | None = None) -> list[str]:
     cmd = [sys.executable, "-m", "lac.sweep", "_cell", str(sweep_dir), name]
     if cpus:
         cmd += ["--cpus", ",".join(map(str, cpus))]
+    if parent is not None:
+        cmd += ["--parent", str(parent)]
     return cmd
 
 
@@ -420,8 +427,8 @@ def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, 
                     attempts[name] += 1
                     logf = open(sweep_dir / "logs" / f"{name}.log", "a")
                     env = {**os.environ, **thread_env(len(slots[slot]))}
-                    proc = subprocess.Popen(cell_command(sweep_dir, name, slots[slot]), stdout=logf,
-                                            stderr=subprocess.STDOUT, env=env, preexec_fn=_die_with_parent)
+                    proc = subprocess.Popen(cell_command(sweep_dir, name, slots[slot], parent=os.getpid()),
+                                            stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
                     running[name] = (proc, slot, logf)
                     state[name] = "running"
             for name, (proc, slot, logf) in list(running.items()):
@@ -496,7 +503,10 @@ def main(argv=None) -> int:
     p.add_argument("sweep_dir")
     p.add_argument("name")
     p.add_argument("--cpus", default=None)
+    p.add_argument("--parent", type=int, default=None, help="die with this process (the local engine's driver)")
     args = p.parse_args(argv)
+    if args.parent is not None:
+        die_with_parent(args.parent)
     cpus = [int(x) for x in args.cpus.split(",")] if args.cpus else None
     try:
         return run_cell(args.sweep_dir, args.name, cpus)

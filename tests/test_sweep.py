@@ -119,7 +119,7 @@ def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
             break
         time.sleep(0.2)
     assert short_done and ckpts, "the sweep did not get going"
-    finished = {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30*/summary.json")}
+    finished = {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30-*/summary.json")}
     victims = [p for name in long_runs for p in _pids_of(f"lac.sweep _cell {sweep_dir} puzzle-3x3-{name}")]
     assert victims
     os.kill(victims[0], signal.SIGKILL)  # one run dies...
@@ -130,7 +130,7 @@ def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
     assert _pids_of(f"lac.sweep _cell {sweep_dir}") == []  # no orphan trains on
     result = run_sweep(spec, sweep_dir, jobs=2, progress=False, log=lambda *_: None)
     assert len(result["done"]) == 4 and not result["failed"]
-    assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30*/summary.json")} == finished
+    assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30-*/summary.json")} == finished
     for name in long_runs:
         summary = json.loads((sweep_dir / "runs" / f"puzzle-3x3-{name}" / "summary.json").read_text())
         assert summary["steps"] == 300
