@@ -307,7 +307,9 @@ class _View:
         if progress:
             from tqdm import tqdm
 
-            self.bar = tqdm(total=self.total, desc="sweep", unit="step", dynamic_ncols=True)
+            # Steps already done before this invocation count as initial, so the rate (and ETA) is this one's.
+            initial = min(self.total, sum(current_step(sweep_dir / "runs" / c.name) for c in cells))
+            self.bar = tqdm(total=self.total, initial=initial, desc="sweep", unit="step", dynamic_ncols=True)
         self.rate: dict[str, tuple[float, int]] = {}
 
     def update(self, state: dict[str, str]) -> None:

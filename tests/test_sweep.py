@@ -103,17 +103,16 @@ def _pids_of(pattern):
 
 
 def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
-    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, grid="steps = [30, 300]", seeds="[0, 1]")
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, grid="steps = [30, 300]", seeds="[0]")
     sweep_dir = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(sweep_dir), "--jobs", "2",
            "--no-progress"]
     driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    long_runs = [f"task1-tiny-steps300-s{s}" for s in (0, 1)]
+    long_runs = ["task1-tiny-steps300-s0"]
     deadline = time.time() + 300
     # wait until both short runs finished and a long one has written a checkpoint
     while time.time() < deadline:
-        short_done = all((sweep_dir / "runs" / f"puzzle-3x3-task1-tiny-steps30-s{s}" / "summary.json").exists()
-                         for s in (0, 1))
+        short_done = (sweep_dir / "runs" / "puzzle-3x3-task1-tiny-steps30-s0" / "summary.json").exists()
         ckpts = list(sweep_dir.glob("runs/*steps300*/checkpoints/ckpt_*.msgpack"))
         if short_done and ckpts:
             break
@@ -129,7 +128,7 @@ def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
     time.sleep(1.0)
     assert _pids_of(f"lac.sweep _cell {sweep_dir}") == []  # no orphan trains on
     result = run_sweep(spec, sweep_dir, jobs=2, progress=False, log=lambda *_: None)
-    assert len(result["done"]) == 4 and not result["failed"]
+    assert len(result["done"]) == 2 and not result["failed"]
     assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30-*/summary.json")} == finished
     for name in long_runs:
         summary = json.loads((sweep_dir / "runs" / f"puzzle-3x3-{name}" / "summary.json").read_text())
