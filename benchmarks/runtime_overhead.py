@@ -13,7 +13,7 @@ weights in cache, as a control loop would):
   ``run_with_iobinding`` / LiteRT's raw ``Invoke``, copy the output out;
 - ``act f32``: ``policy.act`` on a float32 observation (all input checks on);
 - ``act f64``: ``policy.act`` on a float64 observation (converted);
-- ``act+lock``: the raw path behind a ``threading.Lock`` (the other way to share one engine
+- ``raw+lock``: the raw path behind a ``threading.Lock`` (the other way to share one engine
   between threads), against ``raw via tls`` (the raw path looked up per thread, which act uses).
 
 The ratio printed is ``act f32 / raw``.

@@ -205,7 +205,9 @@ def _add_export(sub) -> None:
                        description="Export the actor of RUN_DIR's latest checkpoint to a self-describing ONNX "
                                    "(jax2onnx) or TFLite (jax2tf) file. The JAX actor and the exported model are "
                                    "compared on 1,000 observations at batch 1 and 64; past the tolerance (1e-5 "
-                                   "ONNX, 1e-4 TFLite) nothing is written.")
+                                   "ONNX, 1e-4 TFLite) nothing is written. With --quantize int8 the int8 model "
+                                   "is written only if its success over --gate-episodes stays within "
+                                   "--max-success-drop of the float model's on the same episodes.")
     p.add_argument("run_dir")
     p.add_argument("--format", default="onnx", choices=["onnx", "tflite"])
     p.add_argument("--out", default=None, help="output file (default RUN_DIR/policy.<format>)")
