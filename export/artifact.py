@@ -40,19 +40,23 @@ def _space(meta_space: dict | None, dim: int) -> dict:
             "high": meta_space["high"]}
 
 
-def _actor_fn(run, state) -> Callable:
-    """The deployed inference with its parameters baked in, clipped to [-1, 1]: ``obs -> action``, or
-    ``(obs, noise) -> action`` for a family that draws noise (the noise is a graph input).
+def _actor_fn(run, state, act_space: dict) -> Callable:
+    """The deployed inference with its parameters baked in: ``obs -> action``, or ``(obs, noise) -> action``
+    for a family that draws noise (the noise is a graph input), in the action space's own units.
 
-    The clip is a no-op in JAX (tanh), but engines' Tanh kernels may round to 1.0000001: the
-    exported graph keeps actions inside the action space itself. IDQL's graph holds its critic.
+    The actor's tanh output is clipped to [-1, 1] (a no-op in JAX, but engines' Tanh kernels may
+    round to 1.0000001), then mapped affinely onto the action Box (identity for [-1, 1], as OGBench's).
+    IDQL's and CAC's graphs hold their critic.
     """
     import jax.numpy as jnp
 
+    from lac.data.own import to_env_action
+
     policy = run.agent.policy(jax.device_get(state))
+    lo, hi = act_space["low"], act_space["high"]
     if not run.agent.family.noise_shape():
-        return lambda obs: jnp.clip(policy(obs), -1.0, 1.0)
-    return lambda obs, noise: jnp.clip(policy(obs, noise), -1.0, 1.0)
+        return lambda obs: to_env_action(jnp.clip(policy(obs), -1.0, 1.0), lo, hi)
+    return lambda obs, noise: to_env_action(jnp.clip(policy(obs, noise), -1.0, 1.0), lo, hi)
 
 
 def with_input_check(act: Callable) -> Callable:
@@ -187,6 +191,9 @@ def _success_gate(float_run: Callable, int8_run: Callable, env_id: str, episodes
         out[f"{name}_success"] = res["success"]
         out[f"{name}_return_mean"] = res["return_mean"]
     env.close()
+    if out["float_success"] is None:
+        raise ExportError(f"{env_id} reports no success (info['success'] or info['is_success']), which the int8 "
+                          f"gate compares; export this run in float32")
     out["success_drop"] = out["float_success"] - out["int8_success"]
     return out
 
@@ -222,14 +229,14 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
     trained = json.loads((run_dir / "metadata.json").read_text())
     act_space = _space(trained.get("action_space"), act_dim)
     obs_space = _space(trained.get("observation_space"), obs_dim)
-    if not (np.allclose(act_space["low"], -1.0) and np.allclose(act_space["high"], 1.0)):
-        raise ExportError(f"the actor's tanh output covers [-1, 1]; this env's action space is "
-                          f"[{act_space['low']}, {act_space['high']}] and would need rescaling")
+    if not (np.all(np.isfinite(act_space["low"])) and np.all(np.isfinite(act_space["high"]))):
+        raise ExportError(f"the action space [{act_space['low']}, {act_space['high']}] is unbounded; the actor's "
+                          f"tanh output maps onto a bounded Box only")
     family = run.agent.family
     noise_shape = tuple(family.noise_shape())
     if quantize and noise_shape:
         raise ExportError(f"int8 export covers the deterministic family; {family.name} exports in float32")
-    act = _actor_fn(run, state)
+    act = _actor_fn(run, state, act_space)
     reference = jax.jit(act)
     try:
         dataset_obs = run.train_data.observations
@@ -280,7 +287,7 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
         "artifact": fmt,
         "package_version": __version__,
         "env_id": meta_run["env_id"],
-        "dataset": run.cfg.env,
+        "dataset": run.cfg.dataset or run.cfg.env,
         "preset": run.cfg.preset,
         "actor_hidden": list(run.cfg.actor_hidden),
         "family": family.name,

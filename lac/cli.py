@@ -146,10 +146,12 @@ def _run_train(args) -> int:
 
             raise UserError("--checkpoint needs --resume RUN_DIR")
         summary = train(config_from_args(args), run_dir=args.run_dir)
-    score = summary["score"]
-    print(f"run {summary['run_dir']}: {summary['steps']} steps in {summary['wall_seconds']:.0f} s; "
-          f"score (mean success of the last 3 evaluations) "
-          f"{'n/a' if score is None else f'{100 * score:.1f}%'}")
+    score, ret = summary["score"], summary.get("return")
+    if score is None and ret is not None:  # an environment that reports no success
+        result = f"mean return of the last 3 evaluations {ret:.1f}"
+    else:
+        result = f"score (mean success of the last 3 evaluations) {'n/a' if score is None else f'{100 * score:.1f}%'}"
+    print(f"run {summary['run_dir']}: {summary['steps']} steps in {summary['wall_seconds']:.0f} s; {result}")
     return 0
 
 
@@ -184,14 +186,21 @@ def _run_eval(args) -> int:
     else:
         from lac.train import restore
 
+        from lac.data.own import to_env_action
+
         run, state, step, path = restore(args.run_dir, args.checkpoint)
         env_id = args.env or run.metadata["env_id"]
+        if env_id is None:
+            raise UserError(f"{args.run_dir} was trained without an evaluation environment; pass --env ID")
         act = run.agent.host_policy()(state, args.seed)
-        res = evaluate(act, env_id if args.env else run.env, args.episodes, seed=args.seed, progress=True)
+        space = run.metadata["action_space"]
+        res = evaluate(lambda o: to_env_action(act(o), space["low"], space["high"]),
+                       env_id if args.env else run.env, args.episodes, seed=args.seed, progress=True)
         res.update(run_dir=str(args.run_dir), checkpoint=str(path), step=step, env=env_id)
     res["seed"] = args.seed
-    print(f"{res['env']}: success {100 * res['success']:.1f}% over {res['episodes']} episodes "
-          f"(mean return {res['return_mean']:.1f}, mean length {res['length_mean']:.0f})")
+    succ = "" if res["success"] is None else f"success {100 * res['success']:.1f}%, "
+    print(f"{res['env']}: {succ}mean return {res['return_mean']:.1f} +- {res['return_std']:.1f} over {res['episodes']} "
+          f"episodes (mean length {res['length_mean']:.0f})")
     if args.json:
         from lac.atomic import atomic_write_text
 
@@ -311,7 +320,7 @@ def _add_report(sub) -> None:
 
 
 def _run_report(args) -> int:
-    from lac import report
+    from lac import report, report_table5
     from lac.atomic import atomic_write_text
 
     at = tuple(int(x) for x in args.at.split(","))
@@ -325,12 +334,12 @@ def _run_report(args) -> int:
     if specs:  # a sweep: the paper's table shapes first
         text = report.sweep_markdown(rows, specs) + "\n" + text
     if any(r["family"] != "deterministic" for r in rows):
-        text = report.table5_markdown(rows) + "\n" + text
+        text = report_table5.table5_markdown(rows) + "\n" + text
     print(text)
     if args.markdown:
         atomic_write_text(args.markdown, text)
     if args.json:
-        payload = {"runs": rows, "seed_means": report.seed_means(rows, at), "table5": report.table5(rows)}
+        payload = {"runs": rows, "seed_means": report.seed_means(rows, at), "table5": report_table5.table5(rows)}
         if specs:
             tables = report.sweep_tables(rows)
             payload["tables"] = {"methods": tables["methods"],

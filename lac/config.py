@@ -24,6 +24,10 @@ class Config:
     env: str = "puzzle-3x3-play-singletask-task1-v0"
     preset: str = "lac-s"
     data_dir: str | None = None
+    # users' own data instead of OGBench: minari:<id> or a trajectory .npz / .npy directory; env is then
+    # only the run's name, and eval_env the Gymnasium id to evaluate in (Minari: the dataset's own)
+    dataset: str | None = None
+    eval_env: str | None = None
     generate_data: bool = False  # generate a missing manipulation dataset with OGBench's oracles
     seed: int = 0
     # optimisation (Table 6)
@@ -71,8 +75,12 @@ class Config:
 
     def validate(self) -> "Config":
         from lac.data.names import parse
+        from lac.data.own import check_source
 
-        parse(self.env)
+        if self.dataset is None:
+            parse(self.env)
+        else:
+            check_source(self.dataset)
         checks = [
             (self.steps >= 0, "steps must be >= 0"),
             (self.batch_size >= 1, "batch_size must be >= 1"),
@@ -148,12 +156,17 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def env_family(env: str) -> str:
+def env_family(env: str, dataset: str | None = None) -> str:
+    """The key of ENV_DEFAULTS: the OGBench environment family, or ``own`` for users' own data."""
+    if dataset is not None:
+        return "own"
     for fam in ("antmaze", "humanoidmaze", "scene", "puzzle", "cube"):
         if env.startswith(fam):
             return fam
     raise ConfigError(f"no defaults for env {env!r}")
 
+
+OWN_ALPHA = 1.0
 
 ENV_DEFAULTS = {
     "antmaze": dict(gamma=0.995, alpha=10.0),
@@ -161,6 +174,8 @@ ENV_DEFAULTS = {
     "scene": dict(gamma=0.99, alpha=300.0),
     "puzzle": dict(gamma=0.995, alpha=1000.0),
     "cube": dict(gamma=0.995, alpha=300.0),
+    # users' own data (docs/own_data.md: chosen on Pendulum by benchmarks/own_data_defaults.py)
+    "own": dict(gamma=0.99, alpha=OWN_ALPHA),
 }
 
 
@@ -180,13 +195,17 @@ def make_config(preset: str = "lac-s", **overrides) -> Config:
     values = dict(PRESETS[preset])
     values.update({k: v for k, v in overrides.items() if v is not None or k in ("v_min", "v_max")})
     values["preset"] = preset
+    if values.get("dataset") and not overrides.get("env"):
+        from lac.data.own import label
+
+        values["env"] = label(values["dataset"])
     cfg = Config.from_dict(values)
     return resolve(cfg)
 
 
 def resolve(cfg: Config) -> Config:
     """Fill per-environment defaults and validate."""
-    fam = env_family(cfg.env)
+    fam = env_family(cfg.env, cfg.dataset)
     d = ENV_DEFAULTS[fam]
     alpha = cfg.alpha
     if alpha is None and cfg.family in FAMILY_ALPHA:

@@ -65,10 +65,24 @@ def make_env(env_id: str):
     return fix_action_space(env)
 
 
+def success_of(info: dict) -> float | None:
+    """The success an environment reports in its last ``info`` (``success`` or ``is_success``), else None."""
+    for key in ("success", "is_success"):
+        if key in info:
+            return float(info[key])
+    return None
+
+
 def evaluate(act: Callable[[np.ndarray], np.ndarray], env_or_id, episodes: int = 50, seed: int = 0,
              progress: bool = False) -> dict:
-    """Run ``episodes`` episodes with ``act(obs) -> action``; report success rate, return and length."""
+    """Run ``episodes`` episodes with ``act(obs) -> action``; report success rate, return and length.
+
+    Actions are clipped to the environment's action Box. ``success`` is None when the environment
+    reports none (neither ``info["success"]`` nor ``info["is_success"]`` at an episode's end).
+    """
     env = make_env(env_or_id) if isinstance(env_or_id, str) else env_or_id
+    low = np.asarray(env.action_space.low, np.float32)
+    high = np.asarray(env.action_space.high, np.float32)
     successes, returns, lengths = [], [], []
     it = range(episodes)
     if progress:
@@ -80,17 +94,18 @@ def evaluate(act: Callable[[np.ndarray], np.ndarray], env_or_id, episodes: int =
         done, ret, length = False, 0.0, 0
         while not done:
             action = np.asarray(act(np.asarray(obs, dtype=np.float32)), dtype=np.float32)
-            obs, reward, terminated, truncated, info = env.step(np.clip(action, -1.0, 1.0))
+            obs, reward, terminated, truncated, info = env.step(np.clip(action, low, high))
             ret += float(reward)
             length += 1
             done = terminated or truncated
-        success = float(info.get("success", 0.0))
-        successes.append(success)
+        successes.append(success_of(info))
         returns.append(ret)
         lengths.append(length)
+    reported = episodes and all(s is not None for s in successes)
     return {
         "episodes": int(episodes),
-        "success": float(np.mean(successes)) if episodes else float("nan"),
+        "success": float(np.mean(successes)) if reported else (float("nan") if not episodes else None),
         "return_mean": float(np.mean(returns)) if episodes else float("nan"),
+        "return_std": float(np.std(returns)) if episodes else float("nan"),
         "length_mean": float(np.mean(lengths)) if episodes else float("nan"),
     }

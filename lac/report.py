@@ -11,9 +11,19 @@ from lac.errors import UserError
 from lac.train import final_score, load_config, read_jsonl
 
 
+def _preset_config(cfg: Config) -> Config:
+    """The preset's configuration for the run's data (an own-data family without a default alpha keeps the run's)."""
+    from lac.config import ConfigError
+
+    try:
+        return make_config(cfg.preset, env=cfg.env, dataset=cfg.dataset)
+    except ConfigError:
+        return make_config(cfg.preset, env=cfg.env, dataset=cfg.dataset, alpha=cfg.alpha)
+
+
 def reproduce_command(cfg: Config, run_dir: Path) -> str:
     """The ``lac train`` command that recreates a run: the preset plus every field that differs from it."""
-    base = make_config(cfg.preset, env=cfg.env)
+    base = _preset_config(cfg)
     skip = {"preset", "progress"}
     parts = [f"lac train --preset {cfg.preset}", f"--env {cfg.env}"]
     for f in dataclasses.fields(Config):
@@ -79,9 +89,9 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "seed": cfg.seed,
             "steps_done": metrics[-1]["step"] if metrics else 0,
             "steps_planned": cfg.steps,
-            "success_at": {str(s): (100 * by_step[s]["success"] if s in by_step else None) for s in at},
-            "score": None if not evals else 100 * final_score(evals),
-            "evals": [(e["step"], 100 * e["success"]) for e in evals],
+            "success_at": {str(s): (_pct100(by_step[s]["success"]) if s in by_step else None) for s in at},
+            "score": _pct100(final_score(evals)),
+            "evals": [(e["step"], 100 * e["success"]) for e in evals if e.get("success") is not None],
             "return_mean": None if not evals else sum(e.get("return_mean", 0.0) for e in evals[-3:]) / len(evals[-3:]),
             "last_logs": _last_logs(metrics),
             "command": reproduce_command(cfg, d),
@@ -89,6 +99,10 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
         }
         rows.append(row)
     return rows
+
+
+def _pct100(v):
+    return None if v is None else 100 * v
 
 
 def _mean(values):
@@ -134,7 +148,7 @@ def _pct(v) -> str:
 
 def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
     head = ["run", "preset", "critic", "support [v_min, v_max]", "actor loss (alpha)", "seed", "steps"] + \
-           [f"success @{s // 1000}K" for s in at] + ["score (last 3)"]
+           [f"success @{s // 1000}K" for s in at] + ["score (last 3)", "return (last 3)"]
     out = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
         cells = [r["run"], r["preset"], r["critic"], _support_cell(r), f"{r['actor_loss']} ({r['alpha']:g})", str(r["seed"]),
@@ -146,6 +160,7 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
             cells.append(f"(running: {r['score']:.1f}% so far)")
         else:
             cells.append(f"{r['score']:.1f}%")
+        cells.append("—" if r["return_mean"] is None else f"{r['return_mean']:.1f}")
         out.append("| " + " | ".join(cells) + " |")
     out.append("")
     out.append("Success: % of the evaluation episodes (50 unless the run says otherwise); score: mean of the last "
@@ -231,7 +246,7 @@ def _env_task(env: str) -> tuple[str, str]:
 
 def method_label(cfg: Config) -> str:
     """The preset plus every learning field that differs from it (what a table column is)."""
-    base = make_config(cfg.preset, env=cfg.env)
+    base = _preset_config(cfg)
     diffs = [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
              if f.name not in _NOT_CONFIGURATION | {"env", "preset", "eval_every", "eval_episodes"}
              and getattr(cfg, f.name) != getattr(base, f.name)]
@@ -342,56 +357,6 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
         out += ["Reproduce: `lac sweep SPEC` with the spec", ""]
         for text in specs:
             out += ["```toml", text.rstrip(), "```", ""]
-    return "\n".join(out) + "\n"
-
-
-# Table 5: each family's original-critic preset and its LAC-critic preset.
-TABLE5_PAIRS = {"deterministic": ("td3bc", "lac-s"), "fql": ("fql", "fql+lac"), "fawac": ("fawac", "fawac+lac"),
-                "idql": ("idql", "idql+lac"), "cac": ("cac", "cac+lac")}
-FAMILY_TITLE = {"deterministic": "TD3+BC (deterministic)", "fql": "FQL (distilled flow)", "fawac": "FAWAC (flow)",
-                "idql": "IDQL (diffusion)", "cac": "CAC (consistency)"}
-
-
-def table5(rows: list[dict]) -> list[dict]:
-    """Per task and family: the original critic's and the LAC critic's score (mean over finished seeds), the gain."""
-    out = []
-    for env, task in dict.fromkeys(_env_task(r["env"]) for r in rows):
-        for fam, (own, lac) in TABLE5_PAIRS.items():
-            cells = {}
-            for side, preset in (("baseline", own), ("lac_critic", lac)):
-                members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["preset"] == preset]
-                done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
-                returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
-                cells[side] = {"preset": preset, **_stats([r["score"] for r in done]), "seeds": len(members),
-                               "return_mean": _stats(returns)["mean"],
-                               "commands": [r["command"] for r in members]}
-            if cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]:
-                a, b = cells["baseline"]["mean"], cells["lac_critic"]["mean"]
-                out.append({"environment": env, "task": task, "family": fam, **cells,
-                            "gain": None if a is None or b is None else b - a})
-    return out
-
-
-def table5_markdown(rows: list[dict]) -> str:
-    t = table5(rows)
-    if not t:
-        return ""
-
-    def cell(c):
-        if c["mean"] is None:
-            return f"— ({c['seeds']} run(s), none finished)" if c["seeds"] else "not run"
-        ret = "" if c["return_mean"] is None else f", return {c['return_mean']:.1f}"
-        return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']}{ret})"
-
-    out = ["Table 5 shape: each family with its original critic and with the LAC critic (same actor and "
-           "objective); success % (mean of the last three evaluations) as mean ± std over finished seeds.", "",
-           "| environment | task | method | baseline | + LAC critic | gain |", "| --- | --- | --- | --- | --- | --- |"]
-    for r in t:
-        gain = "" if r["gain"] is None else f"**{r['gain']:+.1f}**"
-        out.append(f"| {r['environment']} | {r['task']} | {FAMILY_TITLE[r['family']]} | {cell(r['baseline'])} | "
-                   f"{cell(r['lac_critic'])} | {gain} |")
-    out += ["", "Reproduce:", ""]
-    out += [f"    {c}" for r in t for side in ("baseline", "lac_critic") for c in r[side]["commands"]]
     return "\n".join(out) + "\n"
 
 

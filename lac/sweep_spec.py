@@ -92,7 +92,8 @@ def expand(spec: dict) -> list[Cell]:
         raise SweepSpecError(f"retries must be an integer >= 0, got {retries!r}")
     from lac.data.names import parse
 
-    for env in envs:
+    own_data = "dataset" in fixed or "dataset" in grid  # envs are then only the runs' names
+    for env in ([] if own_data else envs):
         try:
             parse(env)
         except UserError as e:

@@ -18,6 +18,7 @@ from lac.config import Config, value_support
 from lac.data.dataset import NStepSampler
 from lac.data.loading import load_singletask
 from lac.data.names import parse
+from lac.data.own import to_env_action
 from lac.errors import UserError
 from lac.evaluate import evaluate
 
@@ -46,28 +47,38 @@ class Run:
 
     @classmethod
     def build(cls, cfg: Config, make_env: bool = True) -> "Run":
-        name = parse(cfg.env)
-        env, train_ds, _ = load_singletask(cfg.env, cfg.data_dir, generate_missing=cfg.generate_data,
-                                           make_env=make_env)
+        if cfg.dataset is not None:
+            from lac.data.own import load_own
+
+            env, train_ds, info = load_own(cfg.dataset, cfg.eval_env, make_env=make_env)
+            env_id, num_subtasks, spaces = info["env_id"], 1, (info["observation_space"], info["action_space"])
+        else:
+            name = parse(cfg.env)
+            env, train_ds, _ = load_singletask(cfg.env, cfg.data_dir, generate_missing=cfg.generate_data,
+                                               make_env=make_env)
+            env_id, num_subtasks = name.env_id, name.num_subtasks
+            spaces = (_box_dict(env.observation_space), _box_dict(env.action_space)) if env is not None else (None, None)
         st = train_ds.stats()
-        v_min, v_max, reward_scale = value_support(cfg, st["reward_min"], st["reward_max"], name.num_subtasks)
+        v_min, v_max, reward_scale = value_support(cfg, st["reward_min"], st["reward_max"], num_subtasks)
         agent = LAC(cfg, train_ds.obs_dim, train_ds.act_dim, v_min, v_max)
         meta = {
             "lac_version": __version__,
             "jax_version": jax.__version__,
             "device": str(jax.devices()[0]),
-            "env_id": name.env_id,
-            "dataset": cfg.env,
+            "env_id": env_id,
+            "dataset": cfg.dataset or cfg.env,
             "dataset_stats": st,
-            "num_subtasks": name.num_subtasks,
+            "num_subtasks": num_subtasks,
             "support": {"kind": cfg.support, "v_min": v_min, "v_max": v_max, "num_atoms": cfg.num_atoms},
             "reward_scale": reward_scale,
             "family": agent.family.describe(),
             "obs_dim": train_ds.obs_dim,
             "act_dim": train_ds.act_dim,
-            "observation_space": _box_dict(env.observation_space) if env is not None else None,
-            "action_space": _box_dict(env.action_space) if env is not None else None,
+            "observation_space": spaces[0],
+            "action_space": spaces[1],
         }
+        if cfg.dataset is not None:
+            meta["defaults"] = {"gamma": cfg.gamma, "alpha": cfg.alpha, "source": "ENV_DEFAULTS['own'] unless given"}
         return cls(cfg, agent, env, train_ds, meta)
 
 
@@ -137,9 +148,12 @@ def plot_curves(run_dir: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
-    if evals:
+    if evals and all(e.get("success") is not None for e in evals):
         axes[0].plot([e["step"] for e in evals], [100 * e["success"] for e in evals], "o-")
-    axes[0].set(xlabel="gradient steps", ylabel="success (%)", title="evaluation", ylim=(-2, 102))
+        axes[0].set(xlabel="gradient steps", ylabel="success (%)", title="evaluation", ylim=(-2, 102))
+    elif evals:  # an environment without a success signal: its return
+        axes[0].plot([e["step"] for e in evals], [e["return_mean"] for e in evals], "o-")
+        axes[0].set(xlabel="gradient steps", ylabel="mean return", title="evaluation")
     if metrics:
         axes[1].plot([m["step"] for m in metrics], [m["critic_loss"] for m in metrics])
         axes[1].set_yscale("log")
@@ -156,9 +170,15 @@ def plot_curves(run_dir: Path) -> Path | None:
 
 def final_score(evals: list[dict]) -> float | None:
     """Appendix B: the mean success of the last three evaluations."""
-    if not evals:
-        return None
-    return float(np.mean([e["success"] for e in evals[-3:]]))
+    last = [e["success"] for e in evals[-3:]]
+    if not last or any(s is None for s in last):
+        return None  # no evaluation, or an environment that reports no success (see final_return)
+    return float(np.mean(last))
+
+
+def final_return(evals: list[dict]) -> float | None:
+    """The mean return of the last three evaluations (the score where an environment reports no success)."""
+    return float(np.mean([e["return_mean"] for e in evals[-3:]])) if evals else None
 
 
 def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: bool = False,
@@ -224,11 +244,17 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
 
     update = agent.jit_update()
     host_policy = agent.host_policy()
+    eval_episodes = cfg.eval_episodes if run.env is not None else 0
+    if cfg.eval_episodes and run.env is None:
+        log(f"no evaluation environment for {cfg.dataset}: training without evaluation (give --eval-env ID, "
+            f"a registered Gymnasium id, to evaluate)")
+    space = run.metadata["action_space"] or {"low": -1.0, "high": 1.0}
 
     def evaluate_now(st: TrainState, step: int) -> dict:
         # The episodes' seeds (and a family's noise) depend on the step only, not on how the run got there.
         seed = cfg.seed * 1_000_003 + step
-        res = evaluate(host_policy(st, seed), run.env, cfg.eval_episodes, seed=seed)
+        act = host_policy(st, seed)
+        res = evaluate(lambda o: to_env_action(act(o), space["low"], space["high"]), run.env, eval_episodes, seed=seed)
         rec = {"step": step, **res}
         evals.append(rec)
         with open(run_dir / "eval.jsonl", "a") as f:
@@ -275,10 +301,11 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
                 if bar is not None:
                     bar.set_postfix(critic=f"{rec['critic_loss']:.4g}", actor=f"{rec['actor_loss']:.4g}",
                                     q=f"{rec['q_mean']:.4g}", refresh=False)
-            if cfg.eval_episodes and (step % cfg.eval_every == 0 or step == cfg.steps):
+            if eval_episodes and (step % cfg.eval_every == 0 or step == cfg.steps):
                 check_finite(state)
                 rec = evaluate_now(state, step)
-                msg = f"step {step}: success {100 * rec['success']:.1f}% over {rec['episodes']} episodes"
+                msg = (f"step {step}: " + (f"success {100 * rec['success']:.1f}%, " if rec["success"] is not None else "")
+                       + f"return {rec['return_mean']:.1f} +- {rec['return_std']:.1f} over {rec['episodes']} episodes")
                 (bar.write if bar is not None else log)(msg)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save(state, step, wall_before + time.time() - t0)
@@ -295,6 +322,7 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
         "seed": cfg.seed,
         "steps": cfg.steps,
         "score": final_score(evals),
+        "return": final_return(evals),
         "evals": evals,
         "param_counts": counts,
         "wall_seconds": wall_before + time.time() - t0,

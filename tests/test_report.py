@@ -73,7 +73,7 @@ def test_last_logs_average_the_tail_of_the_metrics(exported_runs):
 
 
 def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gain():
-    from lac.report import table5, table5_markdown
+    from lac.report_table5 import table5, table5_markdown
 
     def row(preset, seed, score, done=True):
         fam = preset.split("+")[0] if preset not in ("td3bc", "lac-s") else "deterministic"

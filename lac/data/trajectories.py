@@ -80,12 +80,12 @@ def _check(d: dict[str, np.ndarray], source: str) -> None:
         raise TrajectoryDataError(f"{source}: next_observations {d['next_observations'].shape} vs observations "
                                   f"{obs.shape}")
     for k in ("observations", "actions", "rewards", *[k for k in OPTIONAL if k in d]):
-        bad = _first_nonfinite(d[k])
+        bad = first_nonfinite(d[k])
         if bad is not None:
             raise TrajectoryDataError(f"{source}: {k} has a NaN or inf at row {bad}")
 
 
-def _first_nonfinite(a: np.ndarray, chunk: int = 1 << 20) -> int | None:
+def first_nonfinite(a: np.ndarray, chunk: int = 1 << 20) -> int | None:
     """The first row with a non-finite value, in chunks (a memory-mapped array is never loaded whole)."""
     rows = max(1, chunk // max(1, int(np.prod(a.shape[1:]))))
     for i in range(0, len(a), rows):
@@ -96,20 +96,28 @@ def _first_nonfinite(a: np.ndarray, chunk: int = 1 << 20) -> int | None:
     return None
 
 
+def check_action_bounds(act, low, high, source: str) -> None:
+    """Actions must have the action space's dimension and lie in its Box (a clear error otherwise)."""
+    lo, hi = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    if lo.shape != act.shape[1:]:
+        raise TrajectoryDataError(f"{source}: actions have {act.shape[1]} dimensions, the environment's action "
+                                  f"space {lo.shape[0] if lo.ndim else lo.shape}")
+    rows = max(1, (1 << 20) // max(1, act.shape[1]))
+    for i in range(0, len(act), rows):
+        block = np.asarray(act[i:i + rows], np.float64)
+        out = np.flatnonzero(((block < lo - 1e-6) | (block > hi + 1e-6)).any(axis=1))
+        if len(out):
+            raise TrajectoryDataError(f"{source}: actions lie outside the action space [{lo}, {hi}] (first at row "
+                                      f"{i + out[0]}: {block[out[0]]})")
+
+
 def from_arrays(d: dict[str, np.ndarray], source: str = "<arrays>", action_low=None, action_high=None
                 ) -> OfflineDataset:
     """Validate D4RL-style arrays (and actions against the Box bounds, if given) and build the dataset."""
     _check(d, source)
     act = d["actions"]
     if action_low is not None:
-        lo, hi = np.asarray(action_low, np.float64), np.asarray(action_high, np.float64)
-        if lo.shape != act.shape[1:]:
-            raise TrajectoryDataError(f"{source}: actions have {act.shape[1]} dimensions, the environment's action "
-                                      f"space {lo.shape[0] if lo.ndim else lo.shape}")
-        out = np.flatnonzero(((np.asarray(act) < lo - 1e-6) | (np.asarray(act) > hi + 1e-6)).any(axis=1))
-        if len(out):
-            raise TrajectoryDataError(f"{source}: {len(out)} actions lie outside the action space [{lo}, {hi}] "
-                                      f"(first at row {out[0]}: {np.asarray(act[out[0]])})")
+        check_action_bounds(act, action_low, action_high, source)
     term = np.asarray(d["terminals"]) > 0.5
     tout = (np.asarray(d["timeouts"]) > 0.5) & ~term
     n = len(term)

@@ -1,0 +1,54 @@
+"""``lac report``'s Table-5 view: each actor family with its original critic and with the LAC critic."""
+
+from __future__ import annotations
+
+from lac.report import _env_task, _stats
+
+# Table 5: each family's original-critic preset and its LAC-critic preset.
+TABLE5_PAIRS = {"deterministic": ("td3bc", "lac-s"), "fql": ("fql", "fql+lac"), "fawac": ("fawac", "fawac+lac"),
+                "idql": ("idql", "idql+lac"), "cac": ("cac", "cac+lac")}
+FAMILY_TITLE = {"deterministic": "TD3+BC (deterministic)", "fql": "FQL (distilled flow)", "fawac": "FAWAC (flow)",
+                "idql": "IDQL (diffusion)", "cac": "CAC (consistency)"}
+
+
+def table5(rows: list[dict]) -> list[dict]:
+    """Per task and family: the original critic's and the LAC critic's score (mean over finished seeds), the gain."""
+    out = []
+    for env, task in dict.fromkeys(_env_task(r["env"]) for r in rows):
+        for fam, (own, lac) in TABLE5_PAIRS.items():
+            cells = {}
+            for side, preset in (("baseline", own), ("lac_critic", lac)):
+                members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["preset"] == preset]
+                done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
+                returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
+                cells[side] = {"preset": preset, **_stats([r["score"] for r in done]), "seeds": len(members),
+                               "return_mean": _stats(returns)["mean"],
+                               "commands": [r["command"] for r in members]}
+            if cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]:
+                a, b = cells["baseline"]["mean"], cells["lac_critic"]["mean"]
+                out.append({"environment": env, "task": task, "family": fam, **cells,
+                            "gain": None if a is None or b is None else b - a})
+    return out
+
+
+def table5_markdown(rows: list[dict]) -> str:
+    t = table5(rows)
+    if not t:
+        return ""
+
+    def cell(c):
+        if c["mean"] is None:
+            return f"— ({c['seeds']} run(s), none finished)" if c["seeds"] else "not run"
+        ret = "" if c["return_mean"] is None else f", return {c['return_mean']:.1f}"
+        return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']}{ret})"
+
+    out = ["Table 5 shape: each family with its original critic and with the LAC critic (same actor and "
+           "objective); success % (mean of the last three evaluations) as mean ± std over finished seeds.", "",
+           "| environment | task | method | baseline | + LAC critic | gain |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in t:
+        gain = "" if r["gain"] is None else f"**{r['gain']:+.1f}**"
+        out.append(f"| {r['environment']} | {r['task']} | {FAMILY_TITLE[r['family']]} | {cell(r['baseline'])} | "
+                   f"{cell(r['lac_critic'])} | {gain} |")
+    out += ["", "Reproduce:", ""]
+    out += [f"    {c}" for r in t for side in ("baseline", "lac_critic") for c in r[side]["commands"]]
+    return "\n".join(out) + "\n"
