@@ -64,8 +64,10 @@ if __name__ == "__main__":
                       progress=False)
     t = time.time()
     train(cfg, run_dir=out, log=lambda *_: None)
+    status = dict(line.split(":", 1) for line in open("/proc/self/status").read().splitlines() if ":" in line)
+    kib = lambda k: int(status.get(k, "0 kB").split()[0]) * 1024  # noqa: E731
     print(json.dumps({"peak_rss": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
-                      "seconds": time.time() - t}))
+                      "rss_anon": kib("RssAnon"), "rss_file": kib("RssFile"), "seconds": time.time() - t}))
 """
 
 
@@ -112,10 +114,12 @@ def main() -> None:
             r = child_peak(path, root / f"run-{n}-{path.suffix or 'dir'}")
             extra = r["peak_rss"] - base
             rows.append({"transitions": n, "route": name, "data_bytes": size, "peak_rss": r["peak_rss"],
+                         "rss_anon_end": r["rss_anon"], "rss_file_end": r["rss_file"],
                          "over_baseline": extra, "ratio_to_data": extra / size, "target_met": extra <= 1.5 * size})
             print(f"{n:>10,} steps, {size / 2**20:7.0f} MiB of data, {name:24s}: peak {r['peak_rss'] / 2**20:6.0f} MiB "
                   f"= baseline + {extra / 2**20:6.0f} MiB = {extra / size:.2f} x data "
-                  f"({'meets' if extra <= 1.5 * size else 'misses'} <= 1.5 x)", flush=True)
+                  f"({'meets' if extra <= 1.5 * size else 'misses'} <= 1.5 x); at the end {r['rss_anon'] / 2**20:.0f} MiB "
+                  f"anonymous + {r['rss_file'] / 2**20:.0f} MiB file-backed (evictable)", flush=True)
         cost = sampler_cost(d)
         rows[-1]["sampler"] = cost
         print(f"{'':10s}  sampler, batch 256, n=4: {cost['mapped_us']:.0f} us on the mapped arrays (page cache warm), "

@@ -1,9 +1,21 @@
+import atexit
 import os
+import shutil
+import tempfile
 import warnings
 
 import pytest
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# One persistent XLA compilation cache for the session, inherited by the sweeps' run processes and Ray's
+# workers: the many tiny runs compile the same update functions, and each compiles once. The cache holds
+# only compiled programs (no results), so every test computes what it asserts.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="lac-tests-xla-")
+    atexit.register(shutil.rmtree, _cache, True)
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
 warnings.filterwarnings("ignore")
 
 TINY_DATASET = "puzzle-3x3-play-v0"

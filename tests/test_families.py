@@ -223,13 +223,21 @@ def test_family_trains_resumes_bit_exactly_exports_and_acts_reproducibly(family_
     assert batch.shape == (5, run.agent.act_dim) and np.all(np.abs(batch) <= 1)
 
 
+def _onnx(run_dir):
+    """The run's ONNX artifact: the one an earlier test exported (and checked), else a new export."""
+    from export.artifact import export_policy
+
+    path = run_dir / "policy.onnx"
+    return path if path.exists() else export_policy(run_dir, "onnx")[0]
+
+
 @pytest.mark.parametrize("fam", ["fql", "idql", "cac"])  # one pass; time inputs and candidates
 def test_a_generative_artifact_runs_on_litert_with_the_same_noise_contract(family_runs, fam):
     import lac
     from export.artifact import export_policy
 
     straight, _ = family_runs[fam]
-    onnx_path, _ = export_policy(straight, "onnx")
+    onnx_path = _onnx(straight)
     tfl_path, desc = export_policy(straight, "tflite")
     assert desc["parity"]["max_abs"] <= 1e-4
     obs = np.zeros((3, 55), np.float32) + 0.1
@@ -241,11 +249,10 @@ def test_a_generative_artifact_runs_on_litert_with_the_same_noise_contract(famil
 
 
 def test_a_ten_step_family_is_slower_than_its_one_step_sibling_in_the_harness(family_runs):
-    from export.artifact import export_policy
     from lac.bench import run_latency
     from runtime.latency import Protocol
 
-    paths = [export_policy(family_runs[f][0], "onnx", out=family_runs[f][0] / "lat.onnx")[0] for f in ("fql", "fawac")]
+    paths = [_onnx(family_runs[f][0]) for f in ("fql", "fawac")]
     doc = run_latency(paths, baselines="none", protocol=Protocol(warmup=20, iters=300), progress=False)
     rows = {r["method"]: r for r in doc["results"] if "artifact" in r}
     fql_row = next(r for r in rows.values() if r["family"] == "fql")
