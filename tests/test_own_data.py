@@ -184,3 +184,26 @@ def test_a_sweep_over_own_data_names_its_runs_by_the_spec_envs():
     assert [c.name for c in cells] == ["pendulum-tiny-alpha1.0-s0", "pendulum-tiny-alpha1.0-s1",
                                        "pendulum-tiny-alpha10.0-s0", "pendulum-tiny-alpha10.0-s1"]
     assert all(c.config["dataset"] == "logs.npz" and c.config["gamma"] == 0.99 for c in cells)
+
+
+def test_a_d4rl_style_hdf5_file_loads_as_its_npz_twin(tmp_path):
+    import h5py
+
+    from lac.data import trajectories
+
+    npz = _npz(tmp_path, "twin")
+    d = dict(np.load(npz))
+    with h5py.File(tmp_path / "twin.hdf5", "w") as f:
+        for k, v in d.items():
+            f.create_dataset(k, data=v)
+        f.create_group("infos").create_dataset("qpos", data=np.zeros((len(d["rewards"]), 2)))  # D4RL's extras
+    a, b = trajectories.load(npz, [-2.0], [2.0]), trajectories.load(tmp_path / "twin.hdf5", [-2.0], [2.0])
+    for field in ("observations", "actions", "rewards", "masks", "valids", "ends"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+    with h5py.File(tmp_path / "bad.h5", "w") as f:
+        f.create_dataset("observations", data=d["observations"])
+    with pytest.raises(TrajectoryDataError, match="lacks the datasets"):
+        trajectories.load(tmp_path / "bad.h5")
+    (tmp_path / "junk.h5").write_bytes(b"not hdf5")
+    with pytest.raises(TrajectoryDataError, match="not a readable HDF5"):
+        trajectories.load(tmp_path / "junk.h5")

@@ -3,8 +3,9 @@
 Keys: ``observations [N, obs_dim]``, ``actions [N, act_dim]``, ``rewards [N]``, ``terminals [N]``
 (the task ended: no bootstrap after ``r_t``), ``timeouts [N]`` (a time limit or truncation: the
 window ends and bootstraps), and optionally ``next_observations [N, obs_dim]``. Sources: an
-``.npz`` file (``np.load(..., allow_pickle=False)``), or a directory of one ``.npy`` per key, which
-is memory-mapped (a dataset larger than RAM trains from the page cache).
+``.npz`` file (``np.load(..., allow_pickle=False)``), a D4RL-style ``.h5``/``.hdf5`` file (its
+top-level datasets, through h5py), or a directory of one ``.npy`` per key, which is memory-mapped
+(a dataset larger than RAM trains from the page cache).
 
 Without ``next_observations``, the next state of row t is row t+1 of the same episode, so the last
 step of an episode that ends by a time limit has no next state and is dropped (a terminal's next
@@ -41,9 +42,11 @@ def read_arrays(path) -> dict[str, np.ndarray]:
         return {k: np.load(files[k], mmap_mode="r", allow_pickle=False) for k in (*REQUIRED, *OPTIONAL) if k in files}
     if not path.exists():
         raise TrajectoryDataError(f"{path} does not exist")
+    if path.suffix in (".h5", ".hdf5"):
+        return _read_hdf5(path)
     if path.suffix != ".npz":
-        raise TrajectoryDataError(f"{path}: a trajectory file is an .npz (or a directory of .npy files), "
-                                  f"got {path.suffix or 'no suffix'}")
+        raise TrajectoryDataError(f"{path}: a trajectory file is an .npz, an .h5/.hdf5 (D4RL's layout) or a "
+                                  f"directory of .npy files, got {path.suffix or 'no suffix'}")
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in REQUIRED if k not in z.files]
@@ -57,6 +60,25 @@ def read_arrays(path) -> dict[str, np.ndarray]:
         raise TrajectoryDataError(f"{path} cannot be read without pickle ({e}); save plain numeric arrays") from e
     except Exception as e:  # a damaged zip
         raise TrajectoryDataError(f"{path} is not a readable .npz ({type(e).__name__}: {e})") from e
+
+
+def _read_hdf5(path: Path) -> dict[str, np.ndarray]:
+    """The top-level datasets of a D4RL-style HDF5 file (h5py reads numbers only; nothing is unpickled)."""
+    try:
+        import h5py
+    except ImportError as e:
+        raise TrajectoryDataError(f"{path}: reading HDF5 needs h5py (pip install h5py, or the minari extra)") from e
+    try:
+        with h5py.File(path, "r") as f:
+            missing = [k for k in REQUIRED if k not in f]
+            if missing:
+                raise TrajectoryDataError(f"{path} lacks the datasets {missing}; it has {sorted(f)}. A trajectory "
+                                          f"file needs {', '.join(REQUIRED)} (next_observations optional)")
+            return {k: np.asarray(f[k]) for k in (*REQUIRED, *OPTIONAL) if k in f}
+    except TrajectoryDataError:
+        raise
+    except Exception as e:  # not HDF5, or damaged
+        raise TrajectoryDataError(f"{path} is not a readable HDF5 file ({type(e).__name__}: {e})") from e
 
 
 def _check(d: dict[str, np.ndarray], source: str) -> None:
