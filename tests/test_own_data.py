@@ -32,6 +32,14 @@ def minari_root(tmp_path_factory):
             done = term or trunc
     env.create_dataset(DATASET_ID, algorithm_name="scripted swing-up + noise", author="lac tests",
                        author_email="tests@example.invalid", code_permalink="tests/test_own_data.py")
+    # A dataset that declares the wrong action bounds for its environment ([-1, 1] for Pendulum's [-2, 2]).
+    unit = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    env = minari.DataCollector(gymnasium.make("Pendulum-v1"), action_space=unit)
+    env.reset(seed=0)
+    for _ in range(200):
+        env.step(np.clip(act(np.zeros(3)), -1, 1))
+    env.create_dataset("pendulum/unit-bounds-v0", algorithm_name="scripted", author="lac tests",
+                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py")
     yield root
     mp.undo()
 
@@ -121,7 +129,8 @@ def test_bad_own_data_is_refused_before_any_training_step(minari_root, tmp_path)
     good = _npz(tmp_path)
     acts = np.load(good)["actions"]
     cases = [
-        (dict(dataset=f"minari:missing/thing-v0"), "local datasets: " + DATASET_ID),
+        (dict(dataset="minari:missing/thing-v0"), "local datasets: " + DATASET_ID),
+        (dict(dataset="minari:pendulum/unit-bounds-v0"), r"differ from Pendulum-v1's"),
         (dict(dataset=str(_npz(tmp_path, "big", actions=acts * 2))), "outside the action space"),  # torques beyond 2
         (dict(dataset=str(_npz(tmp_path, "wide", actions=np.concatenate([acts, acts], 1)))), "do not match Pendulum-v1"),
         (dict(dataset=str(good), eval_env="CartPole-v1"), "supported is a flat Box"),
