@@ -87,7 +87,7 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "actor_loss": cfg.actor_loss,
             "alpha": cfg.alpha,
             "seed": cfg.seed,
-            "steps_done": metrics[-1]["step"] if metrics else 0,
+            "steps_done": _steps_done(d, cfg, metrics, evals),
             "steps_planned": cfg.steps,
             "success_at": {str(s): (_pct100(by_step[s]["success"]) if s in by_step else None) for s in at},
             "score": _pct100(final_score(evals)),
@@ -99,6 +99,18 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
         }
         rows.append(row)
     return rows
+
+
+def _steps_done(run_dir: Path, cfg: Config, metrics: list[dict], evals: list[dict]) -> int:
+    """The steps a run has logged; one at its planned steps counts as finished only once its summary says so
+    (until then its final evaluation is still running: it counts as far as its last evaluation)."""
+    step = metrics[-1]["step"] if metrics else 0
+    if step < cfg.steps:
+        return step
+    summary = run_dir / "summary.json"
+    if summary.exists() and json.loads(summary.read_text()).get("steps", 0) >= cfg.steps:
+        return step
+    return min(cfg.steps - 1, evals[-1]["step"] if evals else 0)
 
 
 def _pct100(v):

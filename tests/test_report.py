@@ -90,3 +90,15 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
     assert t["cac"]["gain"] is None and t["cac"]["lac_critic"]["seeds"] == 0
     text = table5_markdown(rows)
     assert "**+25.0**" in text and "not run" in text and "lac train --preset fql+lac --seed 1" in text
+
+
+def test_a_run_at_its_last_step_without_its_summary_is_still_running(exported_runs, tmp_path):
+    """Training logged the planned steps but the final evaluation has not been written: not finished yet."""
+    src = exported_runs["lac-s"]["run_dir"]
+    _copy_as_seed(src, tmp_path / "a", 0, 0.2)
+    (tmp_path / "a" / "summary.json").unlink()
+    evals = (tmp_path / "a" / "eval.jsonl").read_text().splitlines()
+    (tmp_path / "a" / "eval.jsonl").write_text("\n".join(evals[:-1]) + "\n")  # the 30-step evaluation is pending
+    (row,) = collect([tmp_path / "a"])
+    assert row["steps_done"] == 20 and row["steps_planned"] == 30
+    assert "(running: 20.0% so far)" in markdown([row])
