@@ -31,7 +31,8 @@ def minari_root(tmp_path_factory):
             obs, _, term, trunc, _ = env.step(act(obs))
             done = term or trunc
     env.create_dataset(DATASET_ID, algorithm_name="scripted swing-up + noise", author="lac tests",
-                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py")
+                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py",
+                       eval_env="Pendulum-v1", description="Pendulum swing-up logged with heavy action noise")
     # A dataset that declares the wrong action bounds for its environment ([-1, 1] for Pendulum's [-2, 2]).
     unit = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
     env = minari.DataCollector(gymnasium.make("Pendulum-v1"), action_space=unit)
@@ -39,7 +40,8 @@ def minari_root(tmp_path_factory):
     for _ in range(200):
         env.step(np.clip(act(np.zeros(3)), -1, 1))
     env.create_dataset("pendulum/unit-bounds-v0", algorithm_name="scripted", author="lac tests",
-                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py")
+                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py",
+                       eval_env="Pendulum-v1", description="declares [-1, 1] torques for Pendulum's [-2, 2]")
     yield root
     mp.undo()
 
