@@ -24,7 +24,7 @@ class Config:
     env: str = "puzzle-3x3-play-singletask-task1-v0"
     preset: str = "lac-s"
     data_dir: str | None = None
-    # users' own data instead of OGBench: minari:<id> or a trajectory .npz / .npy directory; env is then
+    # users' own data instead of OGBench: minari:<id>, a trajectory .npz / .h5 / .npy directory; env is then
     # only the run's name, and eval_env the Gymnasium id to evaluate in (Minari: the dataset's own)
     dataset: str | None = None
     eval_env: str | None = None
