@@ -169,7 +169,8 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
 
 
 def die_with_parent(parent: int) -> None:
-    """In a run started by the local engine: get SIGKILL when the driver dies (Linux), so no orphan trains on.
+    """Get SIGKILL when the process that started this run dies (Linux): the local engine's driver or
+    the Ray worker whose task was cancelled, so no orphan trains on.
 
     Set by the child itself (no ``preexec_fn`` in a threaded driver); if the driver died before this
     line, the parent is no longer ``parent`` and the run stops at once.
@@ -359,7 +360,7 @@ def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, 
 def _ray_task(sweep_dir: str, name: str, env: dict) -> int:
     """One cell inside a Ray worker: the same ``_cell`` process, its output in the sweep's log."""
     with open(Path(sweep_dir) / "logs" / f"{name}.log", "a") as logf:
-        return subprocess.run(cell_command(sweep_dir, name), stdout=logf, stderr=subprocess.STDOUT,
+        return subprocess.run(cell_command(sweep_dir, name, parent=os.getpid()), stdout=logf, stderr=subprocess.STDOUT,
                               env={**os.environ, **env}).returncode
 
 
@@ -410,7 +411,7 @@ def main(argv=None) -> int:
     p.add_argument("sweep_dir")
     p.add_argument("name")
     p.add_argument("--cpus", default=None)
-    p.add_argument("--parent", type=int, default=None, help="die with this process (the local engine's driver)")
+    p.add_argument("--parent", type=int, default=None, help="die with this process (the driver or Ray worker)")
     args = p.parse_args(argv)
     if args.parent is not None:
         die_with_parent(args.parent)

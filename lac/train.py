@@ -19,6 +19,7 @@ from lac.data.dataset import NStepSampler
 from lac.data.loading import load_singletask
 from lac.data.names import parse
 from lac.data.own import to_env_action
+from lac.data.trajectories import box_dict
 from lac.errors import UserError
 from lac.evaluate import evaluate
 
@@ -57,7 +58,7 @@ class Run:
             env, train_ds, _ = load_singletask(cfg.env, cfg.data_dir, generate_missing=cfg.generate_data,
                                                make_env=make_env)
             env_id, num_subtasks = name.env_id, name.num_subtasks
-            spaces = (_box_dict(env.observation_space), _box_dict(env.action_space)) if env is not None else (None, None)
+            spaces = (box_dict(env.observation_space), box_dict(env.action_space)) if env is not None else (None, None)
         st = train_ds.stats()
         v_min, v_max, reward_scale = value_support(cfg, st["reward_min"], st["reward_max"], num_subtasks)
         agent = LAC(cfg, train_ds.obs_dim, train_ds.act_dim, v_min, v_max)
@@ -80,11 +81,6 @@ class Run:
         if cfg.dataset is not None:
             meta["defaults"] = {"gamma": cfg.gamma, "alpha": cfg.alpha, "source": "ENV_DEFAULTS['own'] unless given"}
         return cls(cfg, agent, env, train_ds, meta)
-
-
-def _box_dict(space) -> dict:
-    return {"shape": list(space.shape), "dtype": str(space.dtype),
-            "low": np.asarray(space.low).astype(float).tolist(), "high": np.asarray(space.high).astype(float).tolist()}
 
 
 def load_config(run_dir: Path) -> Config:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from lac.data.dataset import OfflineDataset
-from lac.data.trajectories import TrajectoryDataError, check_action_bounds, first_nonfinite
+from lac.data.trajectories import TrajectoryDataError, check_action_bounds, first_nonfinite, flat_box
 
 PREFIX = "minari:"
 
@@ -43,18 +43,9 @@ def open_dataset(dataset_id: str):
     return minari.load_dataset(dataset_id, download=False)
 
 
-def _flat_box(space, what: str, dataset_id: str):
-    from gymnasium.spaces import Box
-
-    if not isinstance(space, Box) or len(space.shape) != 1:
-        raise MinariError(f"minari:{dataset_id}: its {what} space is {space}; supported is a flat Box "
-                          f"(a 1-D vector of floats)")
-    return space
-
-
 def spaces(ds, dataset_id: str):
-    return (_flat_box(ds.observation_space, "observation", dataset_id),
-            _flat_box(ds.action_space, "action", dataset_id))
+    source = f"{PREFIX}{dataset_id}"
+    return flat_box(ds.observation_space, "observation", source), flat_box(ds.action_space, "action", source)
 
 
 def env_ids(ds) -> tuple[str | None, str | None]:

@@ -14,7 +14,7 @@ import numpy as np
 
 from lac.data import minari_data, trajectories
 from lac.data.dataset import OfflineDataset
-from lac.data.trajectories import TrajectoryDataError
+from lac.data.trajectories import TrajectoryDataError, box_dict, flat_box
 
 
 def label(dataset: str) -> str:
@@ -46,19 +46,6 @@ def make_gym_env(env_id: str):
             return gymnasium.make(env_id)
     except gymnasium.error.Error as e:
         raise TrajectoryDataError(f"cannot make the evaluation environment {env_id!r}: {e}") from e
-
-
-def box_dict(space) -> dict:
-    return {"shape": list(space.shape), "dtype": "float32",
-            "low": np.asarray(space.low).astype(float).tolist(), "high": np.asarray(space.high).astype(float).tolist()}
-
-
-def _flat(space, what: str, source: str):
-    from gymnasium.spaces import Box
-
-    if not isinstance(space, Box) or len(space.shape) != 1:
-        raise TrajectoryDataError(f"{source}: the environment's {what} space is {space}; supported is a flat Box")
-    return space
 
 
 def normalise_actions(actions: np.ndarray, low, high) -> np.ndarray:
@@ -102,8 +89,8 @@ def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress
         obs_space = act_space = None
         if env_id is not None:
             env = make_gym_env(env_id)
-            obs_space = _flat(env.observation_space, "observation", env_id)
-            act_space = _flat(env.action_space, "action", env_id)
+            obs_space = flat_box(env.observation_space, "observation", env_id)
+            act_space = flat_box(env.action_space, "action", env_id)
         low = act_space.low if act_space is not None else None
         high = act_space.high if act_space is not None else None
         arrays = trajectories.read_arrays(dataset)
@@ -128,8 +115,8 @@ def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress
             inf = np.full(ds.obs_dim, np.inf, np.float32)
             obs_space, act_space = Box(-inf, inf), Box(low.astype(np.float32), high.astype(np.float32))
     if env is not None:
-        e_obs = _flat(env.observation_space, "observation", env_id)
-        e_act = _flat(env.action_space, "action", env_id)
+        e_obs = flat_box(env.observation_space, "observation", env_id)
+        e_act = flat_box(env.action_space, "action", env_id)
         if e_obs.shape != (ds.obs_dim,) or e_act.shape != (ds.act_dim,):
             raise TrajectoryDataError(f"{dataset}: observations ({ds.obs_dim},) and actions ({ds.act_dim},) do not "
                                       f"match {env_id}'s spaces {e_obs.shape} and {e_act.shape}")

@@ -118,6 +118,22 @@ def first_nonfinite(a: np.ndarray, chunk: int = 1 << 20) -> int | None:
     return None
 
 
+def flat_box(space, what: str, source: str):
+    """``space`` if it is a flat Box (a 1-D vector of floats), else a clear error naming ``source``."""
+    from gymnasium.spaces import Box
+
+    if not isinstance(space, Box) or len(space.shape) != 1:
+        raise TrajectoryDataError(f"{source}: the {what} space is {space}; supported is a flat Box "
+                                  f"(a 1-D vector of floats)")
+    return space
+
+
+def box_dict(space) -> dict:
+    """A Box as run metadata records it (float32: what the actor consumes and emits)."""
+    return {"shape": list(space.shape), "dtype": "float32",
+            "low": np.asarray(space.low).astype(float).tolist(), "high": np.asarray(space.high).astype(float).tolist()}
+
+
 def check_action_bounds(act, low, high, source: str) -> None:
     """Actions must have the action space's dimension and lie in its Box (a clear error otherwise)."""
     lo, hi = np.asarray(low, np.float64), np.asarray(high, np.float64)
