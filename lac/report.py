@@ -137,11 +137,17 @@ def seed_means(rows: list[dict], at=(10_000, 20_000)) -> list[dict]:
             "runs": [m["run"] for m in members],
             "seeds": [m["seed"] for m in members],
             "configuration": (f"{first['preset']} ({first['critic']}), {_support_cell(first)}, "
-                              f"{first['actor_loss']} ({first['alpha']:g})"),
+                              f"{_objective(first)}"),
             "success_at": {str(s): _mean([m["success_at"][str(s)] for m in members]) for s in at},
             "score": _mean([m["score"] for m in members]) if done else None,
         })
     return out
+
+
+def _objective(row: dict) -> str:
+    """The actor's objective and its alpha: the deterministic family's actor loss, else the family's."""
+    name = row["actor_loss"] if row.get("family", "deterministic") == "deterministic" else row["family"]
+    return f"{name} ({row['alpha']:g})"
 
 
 def _support_cell(r: dict) -> str:
@@ -163,7 +169,7 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
            [f"success @{s // 1000}K" for s in at] + ["score (last 3)", "return (last 3)"]
     out = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
-        cells = [r["run"], r["preset"], r["critic"], _support_cell(r), f"{r['actor_loss']} ({r['alpha']:g})", str(r["seed"]),
+        cells = [r["run"], r["preset"], r["critic"], _support_cell(r), _objective(r), str(r["seed"]),
                  f"{r['steps_done']}/{r['steps_planned']}"]
         cells += ["—" if r["success_at"][str(s)] is None else f"{r['success_at'][str(s)]:.0f}%" for s in at]
         if r["score"] is None:

@@ -102,3 +102,10 @@ def test_a_run_at_its_last_step_without_its_summary_is_still_running(exported_ru
     (row,) = collect([tmp_path / "a"])
     assert row["steps_done"] == 20 and row["steps_planned"] == 30
     assert "(running: 20.0% so far)" in markdown([row])
+
+
+def test_objective_column_names_the_family_for_generative_actors():
+    from lac.report import _objective
+
+    assert _objective({"family": "deterministic", "actor_loss": "fql", "alpha": 0.3}) == "fql (0.3)"
+    assert _objective({"family": "fawac", "actor_loss": "fql", "alpha": 0.3}) == "fawac (0.3)"
