@@ -112,7 +112,7 @@ class LAC:
         """The deployed inference (exported as is): deterministic, or with the family's noise as input."""
         q = None
         if self.family.critic_at_inference:
-            q = lambda o, a: self.q_value(critic_params, o, a, self.cfg.q_agg)  # noqa: E731
+            q = lambda o, a: self.critic_side.q_unstacked(critic_params, o, a, self.cfg.q_agg)  # noqa: E731
         return self.family.act(actor_params, obs, noise, q)
 
     def policy(self, state: TrainState):

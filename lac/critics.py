@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 
 from lac import losses
@@ -36,13 +37,22 @@ class Critic:
         if self.cfg.critic_loss == "categorical":
             q = losses.categorical_expectation(out, self.support)
         else:
-            q = out[..., 0]
+            q = jnp.squeeze(out, axis=-1)  # not out[..., 0]: a gather, which TFLite cannot take with a dynamic batch
         return q if self.cfg.critic_ensemble > 1 else q[None]
 
     def q(self, params, obs, actions, agg: str = "mean") -> jnp.ndarray:
         """Scalar Q (eq. 7 for the categorical head), aggregated over the ensemble by ``mean`` or ``min``."""
-        qs = self._members(self.module.apply({"params": params}, obs, actions))
-        return jnp.min(qs, axis=0) if agg == "min" else jnp.mean(qs, axis=0)
+        return _aggregate(self._members(self.module.apply({"params": params}, obs, actions)), agg)
+
+    def q_unstacked(self, params, obs, actions, agg: str = "mean") -> jnp.ndarray:
+        """``q`` with each ensemble member applied to its own slice of the stacked parameters: the form
+        deployed graphs use (plain dense layers; ONNX converters cannot batch a vmapped flax layer)."""
+        if self.cfg.critic_ensemble == 1:
+            return self.q(params, obs, actions, agg)
+        single = make_critic(self.cfg, ensemble=1)
+        outs = [single.apply({"params": jax.tree_util.tree_map(lambda p, i=i: p[i], params)}, obs, actions)
+                for i in range(self.cfg.critic_ensemble)]
+        return _aggregate(self._members(jnp.stack(outs)), agg)
 
     def loss(self, params, obs, actions, y):
         """Lines 6-7: every member toward the same target y, two-hot CE (eq. 10) or MSE, mean over members."""
@@ -67,6 +77,10 @@ class Critic:
         v = self.value(value_params, obs)
         loss = jnp.mean(losses.expectile(q_data - v, self.cfg.expectile))
         return loss, {"value_loss": loss, "v_mean": jnp.mean(v)}
+
+
+def _aggregate(qs: jnp.ndarray, agg: str) -> jnp.ndarray:
+    return jnp.min(qs, axis=0) if agg == "min" else jnp.mean(qs, axis=0)
 
 
 def _ensemble_ce(logits, target_probs):

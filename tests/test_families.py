@@ -165,6 +165,9 @@ FAMILY_RUN = dict(actor_hidden=(32, 32), num_samples=4, diffusion_steps=3, batch
 
 
 RESUMED = ("fql", "idql")  # one family that bootstraps from its actor, one in-sample (the noise key resumes)
+# IDQL and CAC put their critic in the graph: here their own critics' shape, a twin MLP with the min.
+TWIN_MLP = dict(critic="mlp", critic_width=32, critic_depth=2, critic_loss="mse", n_step=1, critic_ensemble=2,
+                q_agg="min")
 
 
 @pytest.fixture(scope="module")
@@ -175,7 +178,7 @@ def family_runs(tiny_data_dir, tmp_path_factory):
     root = tmp_path_factory.mktemp("family-runs")
     out = {}
     for fam in ("fql", "fawac", "idql", "cac"):
-        extra = {"flow_steps": 3} if fam == "fql" else {}  # FQL's flow is only its distillation target
+        extra = {"fql": {"flow_steps": 3}, "idql": TWIN_MLP, "cac": TWIN_MLP}.get(fam, {})  # FQL: 3 steps to distil
         cfg = make_config("tiny", family=fam, data_dir=str(tiny_data_dir), steps=20, **FAMILY_RUN, **extra)
         straight, split = root / f"{fam}-straight", root / f"{fam}-split"
         train(cfg, run_dir=straight, log=lambda *_: None)
