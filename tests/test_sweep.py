@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -201,3 +202,13 @@ def test_a_started_run_keeps_its_configuration_an_unstarted_one_may_change(tmp_p
     (sweep / "runs" / started).rmdir()
     cells2, _ = prepare(spec, sweep)  # nothing started: the new configuration is taken
     assert all(c.config["lr"] == 0.001 for c in cells2)
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "docs" / "sweeps").glob("*.toml")),
+                         ids=lambda p: p.stem)
+def test_the_documented_sweep_specs_are_valid(path):
+    from lac.sweep_spec import expand, read_spec
+
+    spec, _ = read_spec(path)
+    cells = expand(spec)
+    assert cells and len({c.name for c in cells}) == len(cells)
