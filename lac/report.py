@@ -144,6 +144,12 @@ def seed_means(rows: list[dict], at=(10_000, 20_000)) -> list[dict]:
     return out
 
 
+def seed_label(counts: list[int]) -> str:
+    """A learning curve's legend: how many seeds each point averages (fewer where runs are unfinished)."""
+    lo, hi = min(counts), max(counts)
+    return f"{hi} seeds" if lo == hi else f"{lo}-{hi} seeds per point"
+
+
 def _objective(row: dict) -> str:
     """The actor's objective and its alpha: the deterministic family's actor loss, else the family's."""
     name = row["actor_loss"] if row.get("family", "deterministic") == "deterministic" else row["family"]
@@ -397,13 +403,14 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
             if not members:
                 continue
             steps = sorted({s for r in members for s, _ in r["evals"]})
-            mean, std = [], []
+            mean, std, counts = [], [], []
             for s in steps:
                 v = [dict(r["evals"])[s] for r in members if s in dict(r["evals"])]
                 mean.append(np.mean(v))
                 std.append(np.std(v))
+                counts.append(len(v))
             mean, std = np.array(mean), np.array(std)
-            line, = ax.plot(steps, mean, "o-", label=f"{m} ({len(members)} seeds)")
+            line, = ax.plot(steps, mean, "o-", label=f"{m} ({seed_label(counts)})")
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=f"{env} {task}")
         ax.grid(alpha=0.3)

@@ -109,3 +109,10 @@ def test_objective_column_names_the_family_for_generative_actors():
 
     assert _objective({"family": "deterministic", "actor_loss": "fql", "alpha": 0.3}) == "fql (0.3)"
     assert _objective({"family": "fawac", "actor_loss": "fql", "alpha": 0.3}) == "fawac (0.3)"
+
+
+def test_a_curve_legend_says_when_later_points_average_fewer_seeds():
+    from lac.report import seed_label
+
+    assert seed_label([4, 4, 4]) == "4 seeds"
+    assert seed_label([4, 4, 3, 3]) == "3-4 seeds per point"
