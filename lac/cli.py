@@ -324,12 +324,12 @@ def _run_report(args) -> int:
     from lac.atomic import atomic_write_text
 
     at = tuple(int(x) for x in args.at.split(","))
-    run_dirs, specs = report.expand_run_dirs(args.run_dirs)
+    run_dirs, specs, planned = report.expand_run_dirs(args.run_dirs)
     if not run_dirs:
         from lac.errors import UserError
 
-        raise UserError(f"no run directories in {' '.join(args.run_dirs)} (a sweep that has not started a run?)")
-    rows = report.collect(run_dirs, at)
+        raise UserError(f"no run directories in {' '.join(args.run_dirs)}")
+    rows = report.collect(run_dirs, at, planned)
     text = report.markdown(rows, at)
     if specs:  # a sweep: the paper's table shapes first
         text = report.sweep_markdown(rows, specs) + "\n" + text

@@ -65,11 +65,14 @@ def _last_logs(metrics: list[dict]) -> dict:
             for k in DIAGNOSTICS}
 
 
-def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
+def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[dict]:
+    """One row per run directory. ``planned`` maps a sweep cell's run directory that does not exist yet to its
+    Config (from ``expand_run_dirs``): its row says "not started", so a table marks the cell unfinished."""
+    planned = planned or {}
     rows = []
     for d in run_dirs:
         d = Path(d)
-        cfg = load_config(d)
+        cfg = planned[str(d)] if str(d) in planned else load_config(d)
         evals = read_jsonl(d / "eval.jsonl")
         metrics = read_jsonl(d / "metrics.jsonl")
         meta = json.loads((d / "metadata.json").read_text()) if (d / "metadata.json").exists() else {}
@@ -96,6 +99,8 @@ def collect(run_dirs, at=(10_000, 20_000)) -> list[dict]:
             "last_logs": _last_logs(metrics),
             "command": reproduce_command(cfg, d),
             "configuration": configuration_key(cfg),
+            "method": method_label(cfg),
+            "started": str(d) not in planned,
         }
         rows.append(row)
     return rows
@@ -176,7 +181,7 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
     out = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
         cells = [r["run"], r["preset"], r["critic"], _support_cell(r), _objective(r), str(r["seed"]),
-                 f"{r['steps_done']}/{r['steps_planned']}"]
+                 f"{r['steps_done']}/{r['steps_planned']}" if r.get("started", True) else "not started"]
         cells += ["—" if r["success_at"][str(s)] is None else f"{r['success_at'][str(s)]:.0f}%" for s in at]
         if r["score"] is None:
             cells.append("—")
@@ -245,18 +250,24 @@ def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
 
 # ---- sweeps: the paper's table shapes ------------------------------------------------------------
 
-def expand_run_dirs(paths) -> tuple[list[Path], list[str]]:
-    """Run directories from run directories and sweep directories; and the sweep specs met (their text)."""
+def expand_run_dirs(paths) -> tuple[list[Path], list[str], dict]:
+    """Run directories from run directories and sweep directories (every cell of a sweep, started or not);
+    the sweep specs met (their text); and the Config of each cell not started yet, by its run directory."""
+    from lac.config import Config
     from lac.sweep import is_sweep_dir, load_cells
 
-    dirs, specs = [], []
+    dirs, specs, planned = [], [], {}
     for p in map(Path, paths):
         if is_sweep_dir(p):
             specs.append((p / "spec.toml").read_text() if (p / "spec.toml").exists() else "")
-            dirs += [p / "runs" / c.name for c in load_cells(p) if (p / "runs" / c.name / "config.json").exists()]
+            for c in load_cells(p):
+                d = p / "runs" / c.name
+                dirs.append(d)
+                if not (d / "config.json").exists():
+                    planned[str(d)] = Config.from_dict(c.config)
         else:
             dirs.append(p)
-    return dirs, specs
+    return dirs, specs, planned
 
 
 def _env_task(env: str) -> tuple[str, str]:
@@ -288,8 +299,6 @@ def _stats(values: list[float]) -> dict:
 def sweep_tables(rows: list[dict]) -> dict:
     """Table 2 (environment/task rows x method columns, mean +- std over seeds), Table 3 (methods against
     the first, per environment) and per-seed scores. Unfinished runs are counted out and marked."""
-    for r in rows:
-        r.setdefault("method", method_label(load_config(Path(r["run_dir"]))))
     methods = list(dict.fromkeys(r["method"] for r in rows))
     tasks = list(dict.fromkeys(_env_task(r["env"]) for r in rows))
     cells = {}
@@ -304,6 +313,7 @@ def sweep_tables(rows: list[dict]) -> dict:
                 **_stats([r["score"] for r in scored]), "seeds": len(members), "finished": len(finished),
                 "per_seed": {str(r["seed"]): (r["score"] if r in finished else None) for r in members},
                 "unfinished": {str(r["seed"]): r["steps_done"] for r in members if r not in finished},
+                "not_started": [str(r["seed"]) for r in members if not r.get("started", True)],
                 "mean_return": _stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])["mean"],
             }
     envs = list(dict.fromkeys(e for e, _ in tasks))
@@ -360,7 +370,7 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
                 delta = "" if m == ref or c["mean"] is None or base is None else f"{c['mean'] - base:+.1f}"
                 out.append(f"| {e} | {task} | {m} | {_cell_text(c)} | {delta} |")
         out.append("")
-    out += ["Per seed (score %; a run short of its planned steps shows `step N`; mean return of the last three "
+    out += ["Per seed (score %; a run short of its planned steps shows `step N`, one not begun `not started`; mean return of the last three "
             "evaluations, over finished seeds):", ""]
     seeds = sorted({s for c in cells.values() for s in c["per_seed"]}, key=int)
     out += ["| environment | task | configuration | " + " | ".join(f"seed {s}" for s in seeds) +
@@ -368,7 +378,9 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
     for (e, task, m), c in cells.items():
         vals = []
         for s in seeds:
-            if s in c["unfinished"]:
+            if s in c["not_started"]:
+                vals.append("not started")
+            elif s in c["unfinished"]:
                 vals.append(f"step {c['unfinished'][s]}")
             elif c["per_seed"].get(s) is not None:
                 vals.append(f"{c['per_seed'][s]:.1f}")

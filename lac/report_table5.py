@@ -22,6 +22,7 @@ def table5(rows: list[dict]) -> list[dict]:
                 done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
                 returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
                 cells[side] = {"preset": preset, **_stats([r["score"] for r in done]), "seeds": len(members),
+                               "started": sum(r.get("started", True) for r in members),
                                "return_mean": _stats(returns)["mean"],
                                "commands": [r["command"] for r in members]}
             if cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]:
@@ -38,7 +39,9 @@ def table5_markdown(rows: list[dict]) -> str:
 
     def cell(c):
         if c["mean"] is None:
-            return f"— ({c['seeds']} run(s), none finished)" if c["seeds"] else "not run"
+            if not c["seeds"]:
+                return "not run"
+            return f"— ({c['seeds']} run(s), none finished)" if c["started"] else f"not started ({c['seeds']} planned)"
         ret = "" if c["return_mean"] is None else f", return {c['return_mean']:.1f}"
         return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']}{ret})"
 

@@ -57,7 +57,7 @@ def table_from_summaries(sweep_dir):
 
 
 def table_from_report(sweep_dir):
-    dirs, _ = report.expand_run_dirs([sweep_dir])
+    dirs, _, _ = report.expand_run_dirs([sweep_dir])
     t = report.sweep_tables(report.collect(dirs))
     by_method = {m: c for (_, _, m), c in t["cells"].items()}
     names = {c.name.rsplit("-s", 1)[0]: c for c in load_cells(sweep_dir)}
@@ -212,3 +212,31 @@ def test_the_documented_sweep_specs_are_valid(path):
     spec, _ = read_spec(path)
     cells = expand(spec)
     assert cells and len({c.name for c in cells}) == len(cells)
+
+
+def test_report_shows_a_cell_not_started_as_not_started(exported_runs, tmp_path, capsys):
+    """A spec's cell without a run directory is in the report, marked, and keeps its method's mean unfinished."""
+    import shutil
+
+    from lac.cli import main
+    from lac.sweep import prepare
+
+    sweep = tmp_path / "sweep"
+    spec = write_spec(tmp_path / "spec.toml", tmp_path, grid="n_step = [1, 4]", seeds="[0, 1]")
+    cells, _ = prepare(spec, sweep)
+    started = next(c.name for c in cells if c.config["n_step"] == 1 and c.config["seed"] == 0)
+    shutil.copytree(exported_runs["lac-s"]["run_dir"], sweep / "runs" / started)
+    cell = next(c for c in cells if c.name == started)
+    (sweep / "runs" / started / "config.json").write_text(json.dumps(cell.config))  # a run of that cell
+    assert main(["report", str(sweep), "--json", str(tmp_path / "r.json")]) == 0
+    out = capsys.readouterr().out
+    table2 = out.split("Table 3 shape")[0]
+    # neither configuration has all its seeds: one has a finished run, the other none started
+    assert "unfinished (1/2 seeds done)" in table2 and "unfinished (0/2 seeds done)" in table2, table2
+    per_run = out.split("| run | preset")[1].split("Success:")[0]
+    assert per_run.count("| not started |") == 3  # the steps column, one row per unstarted cell
+    per_seed = out.split("Per seed")[1].split("Reproduce")[0]
+    assert per_seed.count("| not started") == 3 and "step 30" not in per_seed
+    rows = json.loads((tmp_path / "r.json").read_text())["runs"]
+    assert sorted(r["run"] for r in rows) == sorted(c.name for c in cells)
+    assert [r["run"] for r in rows if r["started"]] == [started]
