@@ -48,14 +48,15 @@ def method_name(preset: str, family: str) -> str:
     return f"{base} + LAC critic" if preset.endswith("+lac") else (base if preset == family else f"{base} ({preset})")
 
 
-def _actor_text(family: str, hidden, steps: int, noise: dict) -> str:
+def _actor_text(family: str, hidden, steps: int, noise: dict, critic_in_graph: bool = False) -> str:
     size = f"[{hidden[0]}]x{len(hidden)}" if hidden else ""
     if family == "deterministic":
         return f"Det. {size}".strip()
     kind = {"fql": "Distilled flow", "fawac": "Flow", "idql": "Diffusion", "cac": "Consistency"}.get(family, family)
     text = f"{kind} {size}, {steps} step{'s' if steps != 1 else ''}"
-    if family == "idql" and noise.get("shape"):
-        text += f" x {noise['shape'][0]} candidates + critic"
+    shape = noise.get("shape") or []
+    if critic_in_graph and len(shape) == 3:  # (candidates, steps, act_dim): the critic ranks the candidates
+        text += f" x {shape[0]} candidates + critic"
     return text
 
 
@@ -73,18 +74,54 @@ def _artifact_entry(path: Path) -> dict:
         name += f" {precision}"
     hidden = meta.get("actor_hidden", [])
     noise = meta.get("noise") or {}
-    entry = {"method": name, "actor": _actor_text(family, hidden, meta.get("steps_at_inference", 1), noise),
+    entry = {"method": name, "actor": _actor_text(family, hidden, meta.get("steps_at_inference", 1), noise,
+                                                  bool(meta.get("critic_in_graph", family == "idql"))),
              "source": str(policy.source), "artifact": meta["artifact"], "preset": preset, "precision": precision,
              "family": family, "noise_shape": list(noise.get("shape", [])),
              "bytes": Path(policy.source).stat().st_size,
              "env_id": meta.get("env_id"), "training_step": meta.get("training_step"),
              "obs_dim": int(policy.observation_space.shape[0])}
-    summary = Path(policy.source).parent / "summary.json"
-    if summary.exists():
-        score = json.loads(summary.read_text()).get("score")
-        if score is not None:
-            entry["score"] = 100.0 * score
+    entry.update(run_score(policy.source))
     return entry
+
+
+def run_score(source) -> dict:
+    """The success (%) in the summary.json beside an artifact, and the step it was scored at; {} if none."""
+    summary = Path(source).parent / "summary.json"
+    if not summary.exists():
+        return {}
+    s = json.loads(summary.read_text())
+    return {} if s.get("score") is None else {"score": 100.0 * s["score"], "score_step": s.get("steps")}
+
+
+def plot_inputs(paths, log=print) -> list[str]:
+    """The artifacts Figure 1 can time (ONNX Runtime): a run directory without ``policy.onnx`` is skipped
+    with a message saying how to export it; an error only when nothing is left."""
+    keep = []
+    for p in map(Path, paths):
+        if p.is_dir() and not (p / "policy.onnx").exists():
+            why = "only policy.tflite (Figure 1 times ONNX Runtime)" if (p / "policy.tflite").exists() else \
+                "no exported policy"
+            log(f"skipped {p}: {why}; export it with `lac export {p}`")
+            continue
+        keep.append(str(p))
+    if not keep:
+        raise UserError("none of the run directories has a policy.onnx to time; run `lac export RUN_DIR` first")
+    return keep
+
+
+def refresh_scores(doc: dict, log=print) -> dict:
+    """Success from each artifact's run as it is now (a latency JSON keeps what its runs had when measured);
+    a warning where the score is from a later step than the exported artifact."""
+    for r in doc["results"]:
+        if r.get("artifact") and Path(str(r.get("source", ""))).exists():
+            r.pop("score", None)
+            r.update(run_score(r["source"]))
+        step, scored = r.get("training_step"), r.get("score_step")
+        if r.get("score") is not None and step is not None and scored is not None and int(step) != int(scored):
+            log(f"warning: {r['method']}: the artifact is from step {step} but its run's score is from step "
+                f"{scored}; export the run again (`lac export RUN_DIR`) to plot its final actor")
+    return doc
 
 
 def run_latency(policies=(), baselines: str = "all", backends=("onnxruntime",), protocol: Protocol = Protocol(),

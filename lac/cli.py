@@ -100,8 +100,15 @@ def _config_options(parser: argparse.ArgumentParser) -> None:
             base = next((a for a in args if a is not type(None)), t) if args else t
             kw["type"] = base
         default = f.default if f.default is not dataclasses.MISSING else None
-        kw["help"] = f"(default: {'per-env' if default is None else default}, or the preset's)"
+        unset = UNSET_MEANS.get(f.name, "per-env")
+        kw["help"] = f"(default: {unset if default is None else default}, or the preset's)"
         parser.add_argument(flag, **kw)
+
+
+# What an unset (None) field means, where it is not the per-environment default.
+UNSET_MEANS = {"consistency_horizon": "the run's steps", "data_dir": "$LAC_DATA_DIR or ~/.ogbench/data",
+               "dataset": "none: OGBench's", "eval_env": "a Minari dataset's own, else none",
+               "v_min": "from --support", "v_max": "from --support"}
 
 
 def _add_train(sub) -> None:
@@ -345,7 +352,8 @@ def _run_report(args) -> int:
             payload["tables"] = {"methods": tables["methods"],
                                  "cells": [{"environment": e, "task": t, "method": m, **c}
                                            for (e, t, m), c in tables["cells"].items()],
-                                 "env_means": [{"environment": e, "method": m, "mean": v}
+                                 "env_means": [{"environment": e, "method": m, "mean": v,
+                                                "std": tables["env_std"].get((e, m))}
                                                for (e, m), v in tables["env_means"].items()],
                                  "specs": specs}
         atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")

@@ -53,10 +53,12 @@ def run(args) -> int:
         else:
             from runtime.latency import Protocol
 
-            doc = bench.run_latency(args.results, "none", ("onnxruntime",), Protocol(args.warmup, args.iters))
+            doc = bench.run_latency(bench.plot_inputs(args.results), "none", ("onnxruntime",),
+                                    Protocol(args.warmup, args.iters))
             print(bench.markdown_table(doc))
             if args.json:
                 atomic_write_text(args.json, json.dumps(doc, indent=2) + "\n")
+        bench.refresh_scores(doc)
         scores = json.loads(open(args.scores).read()) if args.scores else None
         print(f"wrote {bench.plot(doc, args.out, scores)}")
         return 0

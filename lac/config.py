@@ -10,6 +10,10 @@ from typing import Literal
 from lac.errors import UserError
 
 FAMILIES = ("deterministic", "fql", "fawac", "idql", "cac")
+# What a resumed run may change: its length and its bookkeeping, never what it learns (evaluation draws
+# its own seeds, so the training stream stays bit-exact).
+RESUME_SETTINGS = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints",
+                   "progress", "data_dir", "generate_data")
 
 
 class ConfigError(UserError, ValueError):
@@ -65,6 +69,9 @@ class Config:
     expectile: float = 0.9  # idql, fawac: IQL value expectile (0.9 manipulation, 0.7 locomotion)
     consistency_steps: int = 150  # cac: noise levels at the end of the 2 -> N schedule
     consistency_sample_steps: int = 2  # cac: steps of its sampler (1: one pass)
+    # cac: the steps K over which the noise levels grow 2 -> consistency_steps; unset: the run's steps, fixed
+    # when the run starts, so a run extended with --resume --steps keeps its schedule
+    consistency_horizon: int | None = None
     # bookkeeping
     log_every: int = 1000
     eval_every: int = 100_000
@@ -77,6 +84,7 @@ class Config:
         from lac.data.names import parse
         from lac.data.own import check_source
 
+        self._check_types()
         if self.dataset is None:
             parse(self.env)
         else:
@@ -96,6 +104,7 @@ class Config:
              "flow_steps, diffusion_steps and num_samples must be >= 1"),
             (self.consistency_steps >= 2 and self.consistency_sample_steps >= 1,
              "consistency_steps must be >= 2, consistency_sample_steps >= 1"),
+            (self.consistency_horizon is None or self.consistency_horizon >= 1, "consistency_horizon must be >= 1"),
             (0 < self.expectile < 1, "expectile must be in (0, 1)"),
             (self.critic_loss in ("categorical", "mse"), f"critic_loss must be categorical or mse"),
             (self.support in ("literal", "data", "scaled"), "support must be literal, data or scaled"),
@@ -116,6 +125,31 @@ class Config:
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)
+
+    def _check_types(self) -> None:
+        """Each field holds its annotated type (a sweep spec or a JSON file can give 1.5 for steps)."""
+        for f in fields(self):
+            v, ann = getattr(self, f.name), str(f.type)
+            if v is None and "None" in ann:
+                continue
+            if ann.startswith("Literal") or ann.startswith("str"):
+                ok = isinstance(v, str)
+            elif ann.startswith("tuple[int"):
+                ok = isinstance(v, tuple) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
+            elif ann.startswith("int"):
+                ok = isinstance(v, int) and not isinstance(v, bool)
+            elif ann.startswith("float"):
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            elif ann == "bool":
+                ok = isinstance(v, bool)
+            else:
+                raise AssertionError(f"Config.{f.name}: no type check for {ann}")
+            if not ok:
+                base = ann.split(" | ")[0]
+                kind = base.replace("Literal[", "one of ").rstrip("]") if base.startswith("Literal") else \
+                    {"tuple[int, ...]": "a list of integers", "int": "an integer", "float": "a number",
+                     "bool": "true or false", "str": "a string"}[base]
+                raise ConfigError(f"{f.name} must be {kind}{' (or unset)' if 'None' in ann else ''}, got {v!r}")
 
     @classmethod
     def from_dict(cls, d: dict) -> "Config":

@@ -28,6 +28,23 @@ class Critic:
         """V(s) for the in-sample families (IDQL, FAWAC): the critic's backbone, one scalar output."""
         return make_critic(self.cfg, outputs=1, ensemble=1)
 
+    def describe(self, in_sample: bool) -> dict:
+        """What the run's metadata records of the critic side (docs/families.md has the reasons)."""
+        c = self.cfg
+        head = (f"categorical over {c.num_atoms} atoms in [{self.v_min:g}, {self.v_max:g}], Q = expectation (eq. 7)"
+                if c.critic_loss == "categorical" else "scalar Q, MSE")
+        out = {"backbone": c.critic, "loss": c.critic_loss, "n_step": c.n_step, "ensemble": c.critic_ensemble,
+               "head": head}
+        if in_sample:
+            out["value"] = ("V(s): the critic's backbone with one scalar output, expectile regression on "
+                            "Q_target of dataset actions" + (
+                                "; not categorical, offset by the support's centre (where Q starts)"
+                                if c.critic_loss == "categorical" else ""))
+            out["target"] = "G^(n) + gamma^n V(s_{t+n}) (in-sample)"
+        else:
+            out["target"] = "G^(n) + gamma^n Q_target(s_{t+n}, a'), a' drawn as the family's choices say"
+        return out
+
     @property
     def support(self) -> jnp.ndarray:
         return losses.make_support(self.v_min, self.v_max, self.cfg.num_atoms)

@@ -47,9 +47,17 @@ _NOT_CONFIGURATION = {"seed", "steps", "progress", "data_dir", "generate_data", 
                       "keep_checkpoints"}
 
 
+def _as_planned(cfg: Config) -> Config:
+    """The run's config as it was asked for: CAC's schedule horizon, resolved to the steps when the run
+    started, counts as unset when it still equals them."""
+    if cfg.consistency_horizon is not None and cfg.consistency_horizon == cfg.steps:
+        return dataclasses.replace(cfg, consistency_horizon=None)
+    return cfg
+
+
 def configuration_key(cfg: Config) -> str:
     """What a run learns with, minus its seed and bookkeeping: equal keys are seeds of one configuration."""
-    d = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in _NOT_CONFIGURATION}
+    d = {k: v for k, v in dataclasses.asdict(_as_planned(cfg)).items() if k not in _NOT_CONFIGURATION}
     return json.dumps(d, sort_keys=True, default=list)
 
 
@@ -281,7 +289,7 @@ def _env_task(env: str) -> tuple[str, str]:
 
 def method_label(cfg: Config) -> str:
     """The preset plus every learning field that differs from it (what a table column is)."""
-    base = _preset_config(cfg)
+    base, cfg = _preset_config(cfg), _as_planned(cfg)
     diffs = [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
              if f.name not in _NOT_CONFIGURATION | {"env", "preset", "eval_every", "eval_episodes"}
              and getattr(cfg, f.name) != getattr(base, f.name)]
@@ -317,13 +325,32 @@ def sweep_tables(rows: list[dict]) -> dict:
                 "mean_return": _stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])["mean"],
             }
     envs = list(dict.fromkeys(e for e, _ in tasks))
-    env_means = {}
+    env_means, env_std = {}, {}
     for env in envs:
         for m in methods:
-            per_task = [cells[(e, t, m)]["mean"] for e, t in tasks if e == env and (e, t, m) in cells]
-            if per_task and all(v is not None for v in per_task):
+            here = [cells[(e, t, m)] for e, t in tasks if e == env and (e, t, m) in cells]
+            per_task = [c["mean"] for c in here]
+            if per_task and all(c["mean"] is not None and c["finished"] == c["seeds"] for c in here):
                 env_means[(env, m)] = sum(per_task) / len(per_task)
-    return {"methods": methods, "tasks": tasks, "cells": cells, "env_means": env_means}
+                # the spread over seeds of each seed's mean over the tasks (seeds finished on every task)
+                seeds = set.intersection(*({k for k, v in c["per_seed"].items() if v is not None} for c in here))
+                if seeds:
+                    env_std[(env, m)] = _stats([sum(c["per_seed"][k] for c in here) / len(here) for k in seeds])["std"]
+    return {"methods": methods, "tasks": tasks, "cells": cells, "env_means": env_means, "env_std": env_std}
+
+
+def _env_text(t: dict, env: str, m: str) -> str:
+    if (env, m) not in t["env_means"]:
+        return ""
+    std = t["env_std"].get((env, m))
+    return f"{t['env_means'][(env, m)]:.1f}" + ("" if std is None else f" ± {std:.1f}")
+
+
+def table3_reference(methods: list[str]) -> str:
+    """Table 3's row to compare against: the full configuration, i.e. the first LAC preset without overrides
+    (``lac-s``, ``lac-l``); else the first method without overrides; else the first."""
+    plain = [m for m in methods if " (" not in m]
+    return next((m for m in plain if m in ("lac-s", "lac-l")), plain[0] if plain else methods[0])
 
 
 def _cell_text(c: dict | None, bold: bool = False) -> str:
@@ -354,16 +381,15 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
                 _cell_text(cells.get((e, task, m)), bold=best is not None and means[i] == best and len(methods) > 1)
                 for i, m in enumerate(methods)) + " |")
         if sum(1 for x in tasks if x[0] == env) > 1:
-            out.append(f"| {env} | **mean** | " + " | ".join(
-                f"{t['env_means'][(env, m)]:.1f}" if (env, m) in t["env_means"] else "" for m in methods) + " |")
+            out.append(f"| {env} | **mean** | " + " | ".join(_env_text(t, env, m) for m in methods) + " |")
     out.append("")
     if len(methods) > 1:
-        ref = methods[0]
-        out += [f"Table 3 shape: each configuration against `{ref}` (the spec's first), per task.", ""]
-        out += ["| environment | task | configuration | score | Δ vs first |", "| --- | --- | --- | --- | --- |"]
+        ref = table3_reference(methods)
+        out += [f"Table 3 shape: each configuration against `{ref}` (the full configuration), per task.", ""]
+        out += [f"| environment | task | configuration | score | Δ vs {ref} |", "| --- | --- | --- | --- | --- |"]
         for e, task in tasks:
             base = cells.get((e, task, ref), {}).get("mean")
-            for m in methods:
+            for m in [ref] + [m for m in methods if m != ref]:
                 c = cells.get((e, task, m))
                 if c is None:
                     continue
@@ -397,7 +423,8 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
 
 
 def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Path:
-    """One panel per task; per configuration the mean success over seeds with a ± std band."""
+    """A grid of panels (a row per environment, a panel per task); per configuration the mean success over
+    seeds with a ± std band."""
     import matplotlib
     import numpy as np
 
@@ -407,9 +434,17 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
     t = sweep_tables(rows)
     if not any(r["evals"] for r in rows):
         raise UserError("no run has an evaluation yet; nothing to plot")
-    n = len(t["tasks"])
-    fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 4), squeeze=False)
-    for ax, (env, task) in zip(axes[0], t["tasks"]):
+    envs = list(dict.fromkeys(e for e, _ in t["tasks"]))  # a grid: one row per environment, its tasks across
+    ncols = max(sum(1 for e, _ in t["tasks"] if e == env) for env in envs)
+    fig, axes = plt.subplots(len(envs), ncols, figsize=(5.5 * ncols, 4 * len(envs)), squeeze=False)
+    places = {}
+    for env, task in t["tasks"]:
+        row = envs.index(env)
+        places[(env, task)] = axes[row][sum(1 for k in places if k[0] == env)]
+    for ax in axes.flat:
+        if ax not in places.values():
+            ax.axis("off")
+    for (env, task), ax in places.items():
         for m in t["methods"]:
             members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["method"] == m and r["evals"]]
             if not members:

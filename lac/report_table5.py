@@ -16,20 +16,34 @@ def table5(rows: list[dict]) -> list[dict]:
     out = []
     for env, task in dict.fromkeys(_env_task(r["env"]) for r in rows):
         for fam, (own, lac) in TABLE5_PAIRS.items():
-            cells = {}
-            for side, preset in (("baseline", own), ("lac_critic", lac)):
-                members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["preset"] == preset]
-                done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
-                returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
-                cells[side] = {"preset": preset, **_stats([r["score"] for r in done]), "seeds": len(members),
-                               "started": sum(r.get("started", True) for r in members),
-                               "return_mean": _stats(returns)["mean"],
-                               "commands": [r["command"] for r in members]}
-            if cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]:
-                a, b = cells["baseline"]["mean"], cells["lac_critic"]["mean"]
-                out.append({"environment": env, "task": task, "family": fam, **cells,
-                            "gain": None if a is None or b is None else b - a})
+            # a sweep's grid variants of a preset ("fql (alpha=3)") pair with the same variant of the other
+            here = [r for r in rows if _env_task(r["env"]) == (env, task) and r["preset"] in (own, lac)]
+            for variant in dict.fromkeys(_variant(r) for r in here):
+                entry = _pair(here, own, lac, variant)
+                if entry is not None:
+                    out.append({"environment": env, "task": task, "family": fam, "variant": variant, **entry})
     return out
+
+
+def _variant(row: dict) -> str:
+    """The overrides a run has beyond its preset: its method label without the preset ("" for none)."""
+    return row.get("method", row["preset"])[len(row["preset"]):].strip()
+
+
+def _pair(here: list[dict], own: str, lac: str, variant: str) -> dict | None:
+    """One Table-5 row: the variant's runs on the original critic and on the LAC critic, and the gain."""
+    cells = {}
+    for side, preset in (("baseline", own), ("lac_critic", lac)):
+        members = [r for r in here if r["preset"] == preset and _variant(r) == variant]
+        done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
+        returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
+        cells[side] = {"preset": preset, **_stats([r["score"] for r in done]), "seeds": len(members),
+                       "started": sum(r.get("started", True) for r in members),
+                       "return_mean": _stats(returns)["mean"], "commands": [r["command"] for r in members]}
+    if not (cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]):
+        return None
+    a, b = cells["baseline"]["mean"], cells["lac_critic"]["mean"]
+    return {**cells, "gain": None if a is None or b is None else b - a}
 
 
 def table5_markdown(rows: list[dict]) -> str:
@@ -50,7 +64,8 @@ def table5_markdown(rows: list[dict]) -> str:
            "| environment | task | method | baseline | + LAC critic | gain |", "| --- | --- | --- | --- | --- | --- |"]
     for r in t:
         gain = "" if r["gain"] is None else f"**{r['gain']:+.1f}**"
-        out.append(f"| {r['environment']} | {r['task']} | {FAMILY_TITLE[r['family']]} | {cell(r['baseline'])} | "
+        method = FAMILY_TITLE[r["family"]] + (f" {r['variant']}" if r["variant"] else "")
+        out.append(f"| {r['environment']} | {r['task']} | {method} | {cell(r['baseline'])} | "
                    f"{cell(r['lac_critic'])} | {gain} |")
     out += ["", "Reproduce:", ""]
     out += [f"    {c}" for r in t for side in ("baseline", "lac_critic") for c in r[side]["commands"]]

@@ -58,7 +58,8 @@ def prepare(spec_path, sweep_dir) -> tuple[list[Cell], dict]:
                    and _learning(_with_defaults(old[c.name])) != _learning(c.config)]
         if changed:
             raise SweepSpecError(f"{sweep_dir} was started with a different configuration for {changed[:3]}; "
-                                 f"use a new sweep directory (only steps and evaluation settings may change)")
+                                 f"use a new sweep directory (only steps, evaluation, logging, checkpoint and data_dir "
+                                 f"settings may change)")
     (sweep_dir / "runs").mkdir(parents=True, exist_ok=True)
     (sweep_dir / "logs").mkdir(exist_ok=True)
     atomic_write_text(sweep_dir / "spec.toml", text)
@@ -75,10 +76,10 @@ def _with_defaults(cfg: dict) -> dict:
 
 
 def _learning(cfg: dict) -> dict:
-    """The fields that change what a run learns (a resumed run may only extend steps and evaluation)."""
-    free = {"steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints", "progress",
-            "data_dir", "generate_data"}
-    return {k: v for k, v in cfg.items() if k not in free}
+    """The fields that change what a run learns (a resumed run may change only ``RESUME_SETTINGS``)."""
+    from lac.config import RESUME_SETTINGS
+
+    return {k: v for k, v in cfg.items() if k not in RESUME_SETTINGS}
 
 
 def load_cells(sweep_dir) -> list[Cell]:
@@ -128,8 +129,8 @@ def thread_env(cores: int) -> dict:
     """Environment for a run limited to ``cores`` threads (XLA, BLAS, OpenMP)."""
     n = str(max(1, int(cores)))
     flags = os.environ.get("XLA_FLAGS", "")
-    if int(n) == 1 and "xla_cpu_multi_thread_eigen" not in flags:
-        flags = (flags + " --xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1").strip()
+    if int(n) == 1 and "xla_cpu_multi_thread_eigen" not in flags:  # XLA's own pool follows the cores pinned
+        flags = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
     return {"OMP_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "MKL_NUM_THREADS": n, "XLA_FLAGS": flags,
             "TF_NUM_INTRAOP_THREADS": n}
 
@@ -161,8 +162,10 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     state = run_state(run_dir, cfg.steps)
     if state == "done":
         return 0
-    if state == "partial":
-        train(run_dir=run_dir, resume=True, steps=cfg.steps, progress=False)
+    if state == "partial":  # the spec's steps, evaluation and bookkeeping reach the resumed run
+        from lac.config import RESUME_SETTINGS
+
+        train(run_dir=run_dir, resume=True, settings={k: cell.config[k] for k in RESUME_SETTINGS if k in cell.config})
     else:
         train(cfg, run_dir=run_dir)
     return 0
@@ -234,7 +237,7 @@ class _View:
         self.bar.n = min(done_steps, self.total)
         counts = {k: sum(1 for v in state.values() if v == k) for k in ("queued", "running", "done", "failed")}
         self.bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in counts.items()) +
-                                 (" | " + "; ".join(speeds[:3]) if speeds else ""), refresh=False)
+                                 (" | " + "; ".join(speeds) if speeds else ""), refresh=False)
         self.bar.refresh()
 
     def write(self, msg: str, log=print) -> None:

@@ -14,7 +14,7 @@ import numpy as np
 from lac import __version__, checkpoint
 from lac.agent import LAC, TrainState
 from lac.atomic import atomic_write_text
-from lac.config import Config, value_support
+from lac.config import RESUME_SETTINGS, Config, value_support
 from lac.data.dataset import NStepSampler
 from lac.data.loading import load_singletask
 from lac.data.names import parse
@@ -73,6 +73,7 @@ class Run:
             "support": {"kind": cfg.support, "v_min": v_min, "v_max": v_max, "num_atoms": cfg.num_atoms},
             "reward_scale": reward_scale,
             "family": agent.family.describe(),
+            "critic": agent.critic_side.describe(agent.family.in_sample),
             "obs_dim": train_ds.obs_dim,
             "act_dim": train_ds.act_dim,
             "observation_space": spaces[0],
@@ -179,8 +180,10 @@ def final_return(evals: list[dict]) -> float | None:
 
 def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: bool = False,
           steps: int | None = None, progress: bool | None = None, log=print,
-          checkpoint_file: str | Path | None = None) -> dict:
+          checkpoint_file: str | Path | None = None, settings: dict | None = None) -> dict:
     """Train a new run from ``cfg``, or resume ``run_dir`` (its saved config; ``steps`` may extend it).
+
+    ``settings``: other fields of ``RESUME_SETTINGS`` to change on resume (evaluation, logging, checkpoints).
 
     ``checkpoint_file``: resume from this checkpoint of the run instead of the latest; the run's
     later checkpoints are set aside (renamed ``.ckpt_*.superseded``), as the run continues from there.
@@ -193,13 +196,19 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
         cfg = load_config(run_dir)
     if cfg is None:
         raise RunDirError("train needs a config (or resume=True with a run directory)")
-    overrides = {k: v for k, v in (("steps", steps), ("progress", progress)) if v is not None}
+    settings = dict(settings or {})
+    not_free = sorted(set(settings) - set(RESUME_SETTINGS))
+    if not_free:
+        raise RunDirError(f"a resumed run keeps what it learns; {not_free} cannot change (only {RESUME_SETTINGS})")
+    overrides = {**settings, **{k: v for k, v in (("steps", steps), ("progress", progress)) if v is not None}}
     cfg = dataclasses.replace(cfg, **overrides)
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
     ckpt_dir = run_dir / "checkpoints"
     if not resume and (run_dir / "config.json").exists():
         raise RunDirError(f"{run_dir} already holds a run; continue it with --resume {run_dir} "
                           f"or pick another --run-dir")
+    if not resume and cfg.family == "cac" and cfg.consistency_horizon is None:
+        cfg = dataclasses.replace(cfg, consistency_horizon=cfg.steps)  # the schedule is the first plan's
     cfg.validate()
     run_dir.mkdir(parents=True, exist_ok=True)
     run = Run.build(cfg)

@@ -164,7 +164,7 @@ FAMILY_RUN = dict(actor_hidden=(32, 32), num_samples=4, diffusion_steps=3, batch
                   log_every=10, checkpoint_every=10, progress=False, env="puzzle-3x3-play-singletask-task1-v0")
 
 
-RESUMED = ("fql", "idql")  # one family that bootstraps from its actor, one in-sample (the noise key resumes)
+RESUMED = ("fql", "fawac", "idql", "cac")  # every family: interrupted at 10 steps, resumed to 20
 # IDQL and CAC put their critic in the graph: here their own critics' shape, a twin MLP with the min.
 TWIN_MLP = dict(critic="mlp", critic_width=32, critic_depth=2, critic_loss="mse", n_step=1, critic_ensemble=2,
                 q_agg="min")
@@ -178,7 +178,8 @@ def family_runs(tiny_data_dir, tmp_path_factory):
     root = tmp_path_factory.mktemp("family-runs")
     out = {}
     for fam in ("fql", "fawac", "idql", "cac"):
-        extra = {"fql": {"flow_steps": 3}, "idql": TWIN_MLP, "cac": TWIN_MLP}.get(fam, {})  # FQL: 3 steps to distil
+        # FQL: 3 steps to distil; CAC: the schedule's horizon is the full run's for the interrupted one too
+        extra = {"fql": {"flow_steps": 3}, "idql": TWIN_MLP, "cac": {**TWIN_MLP, "consistency_horizon": 20}}.get(fam, {})
         cfg = make_config("tiny", family=fam, data_dir=str(tiny_data_dir), steps=20, **FAMILY_RUN, **extra)
         straight, split = root / f"{fam}-straight", root / f"{fam}-split"
         train(cfg, run_dir=straight, log=lambda *_: None)
@@ -206,6 +207,9 @@ def test_family_trains_resumes_bit_exactly_exports_and_acts_reproducibly(family_
     meta = json.loads((straight / "metadata.json").read_text())
     assert meta["family"]["name"] == fam and meta["family"]["noise_shape"]
     assert meta["family"]["in_sample_value"] == (fam in ("fawac", "idql"))
+    assert ("value" in meta["critic"]) == (fam in ("fawac", "idql"))  # the critic side's choices are recorded
+    if fam in ("idql", "cac"):  # the metadata names the critic the artifact really ranks with
+        assert "target critic" in meta["family"]["choices"] and "online" not in meta["family"]["choices"]
 
     path, desc = export_policy(straight, "onnx")
     assert desc["family"] == fam and desc["parity"]["max_abs"] <= 1e-5
@@ -224,6 +228,22 @@ def test_family_trains_resumes_bit_exactly_exports_and_acts_reproducibly(family_
     assert np.allclose(np.stack([host(o) for o in obs]), np.stack(first), atol=1e-5)
     batch = lac.load(path, seed=3).act(obs)
     assert batch.shape == (5, run.agent.act_dim) and np.all(np.abs(batch) <= 1)
+
+
+def test_a_cac_run_keeps_its_noise_schedule_when_extended(tiny_data_dir, tmp_path):
+    """CAC's 2 -> N schedule spans the steps first planned; --resume --steps N does not stretch it."""
+    from lac.config import make_config
+    from lac.train import RunDirError, train
+
+    cfg = make_config("tiny", family="cac", data_dir=str(tiny_data_dir), steps=4,
+                      **{**FAMILY_RUN, "checkpoint_every": 2, "log_every": 2}, **TWIN_MLP)
+    train(cfg, run_dir=tmp_path / "r", log=lambda *_: None)
+    assert json.loads((tmp_path / "r" / "config.json").read_text())["consistency_horizon"] == 4
+    with pytest.raises(RunDirError, match=r"\['lr'\] cannot change"):  # what a run learns stays
+        train(run_dir=tmp_path / "r", resume=True, steps=6, settings={"lr": 1.0}, log=lambda *_: None)
+    train(run_dir=tmp_path / "r", resume=True, steps=6, settings={"eval_every": 3}, log=lambda *_: None)
+    saved = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert saved["steps"] == 6 and saved["consistency_horizon"] == 4 and saved["eval_every"] == 3
 
 
 def _onnx(run_dir):

@@ -107,3 +107,36 @@ def test_int8_artifact_is_timed_next_to_float_with_its_size(exported_runs, tmp_p
     assert rows["LAC (tiny) int8"]["bytes"] < rows["LAC (tiny)"]["bytes"] / 2
     table = markdown_table(doc)
     assert "artifact (int8)" in table and f"{rows['LAC (tiny) int8']['bytes'] / 1024:.1f}" in table
+
+
+def test_plot_from_run_directories_skips_unexported_runs_and_rereads_scores(exported_runs, tmp_path, capsys):
+    """Figure 1 from run dirs: success from each run's summary.json, a run with no ONNX export skipped with
+    the command that fixes it; a latency JSON's scores are re-read from the runs, stale ones warned about."""
+    import shutil
+
+    from lac import bench
+    from lac.cli import main
+
+    run = tmp_path / "run"
+    shutil.copytree(exported_runs["lac-s"]["run_dir"], run)
+    (run / "summary.json").write_text(json.dumps({"steps": 30, "score": 0.3}))
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (tmp_path / "tflite_only").mkdir()
+    shutil.copy(run / "policy.tflite", tmp_path / "tflite_only" / "policy.tflite")
+    assert main(["bench", "plot", str(run), str(bare), str(tmp_path / "tflite_only"), "--warmup", "2",
+                 "--iters", "20", "--json", str(tmp_path / "lat.json"), "-o", str(tmp_path / "fig.png")]) == 0
+    out = capsys.readouterr().out
+    assert f"skipped {bare}: no exported policy; export it with `lac export {bare}`" in out
+    assert "only policy.tflite" in out and (tmp_path / "fig.png").stat().st_size > 1000
+    doc = json.loads((tmp_path / "lat.json").read_text())
+    art = next(r for r in doc["results"] if r.get("artifact"))
+    assert art["score"] == pytest.approx(30.0) and art["score_step"] == 30
+    (run / "summary.json").write_text(json.dumps({"steps": 60, "score": 0.5}))  # trained on, not re-exported
+    warnings = []
+    bench.refresh_scores(doc, log=warnings.append)
+    art = next(r for r in doc["results"] if r.get("artifact"))
+    assert art["score"] == pytest.approx(50.0)
+    assert len(warnings) == 1 and "artifact is from step 30" in warnings[0] and "step 60" in warnings[0]
+    with pytest.raises(Exception, match="none of the run directories has a policy.onnx"):
+        bench.plot_inputs([bare])

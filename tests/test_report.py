@@ -90,6 +90,11 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
     assert t["cac"]["gain"] is None and t["cac"]["lac_critic"]["seeds"] == 0
     text = table5_markdown(rows)
     assert "**+25.0**" in text and "not run" in text and "lac train --preset fql+lac --seed 1" in text
+    # a grid variant of both presets is its own row, paired with the same variant
+    alpha = [{**row("fql", 0, 50.0), "method": "fql (alpha=3)"}, {**row("fql+lac", 0, 45.0), "method": "fql+lac (alpha=3)"}]
+    fql = [r for r in table5(rows + alpha) if r["family"] == "fql"]
+    assert [(r["variant"], r["gain"]) for r in fql] == [("", 25.0), ("(alpha=3)", -5.0)]
+    assert "| FQL (distilled flow) (alpha=3) |" in table5_markdown(rows + alpha)
 
 
 def test_a_run_at_its_last_step_without_its_summary_is_still_running(exported_runs, tmp_path):
@@ -116,3 +121,35 @@ def test_a_curve_legend_says_when_later_points_average_fewer_seeds():
 
     assert seed_label([4, 4, 4]) == "4 seeds"
     assert seed_label([4, 4, 3, 3]) == "3-4 seeds per point"
+
+
+def _row(env, method, seed, score, steps_done=100, evals=((50, 0.0), (100, 0.0))):
+    return {"env": env, "method": method, "preset": method.split(" ")[0], "seed": seed, "score": score,
+            "steps_done": steps_done, "steps_planned": 100, "return_mean": -1.0, "evals": list(evals),
+            "run": f"{env}-{method}-{seed}", "started": True}
+
+
+def test_environment_row_is_mean_and_std_over_seeds_and_table3_compares_with_the_full_configuration(tmp_path):
+    from lac.report import plot_seed_bands, sweep_markdown, sweep_tables
+
+    t1, t2 = "puzzle-3x3-play-singletask-task1-v0", "puzzle-3x3-play-singletask-task2-v0"
+    other = "cube-single-play-singletask-task1-v0"
+    rows = [_row(t1, "td3bc", 0, 10.0), _row(t1, "td3bc", 1, 30.0), _row(t2, "td3bc", 0, 50.0),
+            _row(t2, "td3bc", 1, 70.0), _row(t1, "lac-s", 0, 40.0), _row(t1, "lac-s", 1, 40.0),
+            _row(t2, "lac-s", 0, 60.0), _row(t2, "lac-s", 1, 60.0, steps_done=50), _row(other, "td3bc", 0, 5.0)]
+    t = sweep_tables(rows)
+    # td3bc on puzzle: task means 20 and 60; per-seed task averages 30 and 50 -> 40 ± 10
+    assert t["env_means"][("puzzle-3x3-play", "td3bc")] == 40.0
+    assert t["env_std"][("puzzle-3x3-play", "td3bc")] == 10.0
+    # lac-s's seed 1 is unfinished on task 2: no environment mean yet
+    assert ("puzzle-3x3-play", "lac-s") not in t["env_means"]
+    text = sweep_markdown(rows, ["spec"])
+    assert "| puzzle-3x3-play | **mean** | 40.0 ± 10.0 |" in text
+    table3 = text.split("Table 3 shape")[1].split("Per seed")[0]
+    assert "against `lac-s` (the full configuration)" in table3 and "Δ vs lac-s" in table3
+    assert "| puzzle-3x3-play | task1 | td3bc | 20.0 ± 10.0 | -20.0 |" in table3
+    fig = plot_seed_bands(rows, tmp_path / "grid.png")
+    from PIL import Image
+
+    w, h = Image.open(fig).size
+    assert h > w / 2  # two rows of panels (two environments), not one row of three

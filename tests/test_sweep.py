@@ -87,13 +87,14 @@ def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir,
 
 def test_ray_engine(tiny_data_dir, tmp_path):
     ray = pytest.importorskip("ray")  # the dev extra installs it, so CI runs this
-    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, seeds="[0]")
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir)  # 2 x 2: n_step in {1, 4} x seeds {0, 1}
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         result = run_sweep(spec, tmp_path / "sweep", engine="ray", progress=False, log=lambda *_: None)
     finally:
         ray.shutdown()
-    assert len(result["done"]) == 2 and not result["failed"]
+    assert len(result["done"]) == 4 and not result["failed"]
+    assert table_from_report(tmp_path / "sweep") == pytest.approx(table_from_summaries(tmp_path / "sweep"))
     for name in result["done"]:
         summary = json.loads((tmp_path / "sweep" / "runs" / name / "summary.json").read_text())
         assert summary["steps"] == 30 and summary["score"] is not None
@@ -163,6 +164,9 @@ def test_a_failing_run_is_reported_and_the_others_finish(tiny_data_dir, tmp_path
     ({"presets": ["lac-s"]}, "needs 'envs'"),
     ({"envs": [ENV], "presets": ["lac-xl"]}, "unknown preset"),
     ({"envs": [ENV], "retries": -1}, "retries"),
+    ({"envs": [ENV], "set": {"steps": 1.5}}, "steps must be an integer, got 1.5"),
+    ({"envs": [ENV], "grid": {"actor_hidden": [[64, 64], [64.5]]}}, "actor_hidden must be a list of integers"),
+    ({"envs": [ENV], "set": {"lr": "fast"}}, "lr must be a number"),
 ])
 def test_spec_errors_are_clear_before_any_run(spec, match):
     with pytest.raises(SweepSpecError, match=match):

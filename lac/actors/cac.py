@@ -60,7 +60,7 @@ class CAC(Generative):
     name = "cac"
     choices = ("consistency training (scaled, 2 -> N levels) - alpha * Q / stopgrad(mean |Q|); maximum-Q "
                "backup over 10 target-actor actions; the Polyak target actor is the consistency teacher; "
-               "inference: argmax of the online critic over num_samples multistep samples")
+               "inference: argmax of the target critic over num_samples multistep samples")
 
     @property
     def steps_at_inference(self):
@@ -111,7 +111,7 @@ class CAC(Generative):
         """CAC's actor loss: consistency BC - eta * Q(s, pi(s, z)) / stopgrad(mean |Q|)."""
         obs, actions = batch["observations"], batch["actions"]
         k_bc, k_z = jax.random.split(key)
-        n = num_levels(step, self.cfg.steps, self.cfg.consistency_steps)
+        n = num_levels(step, self.cfg.consistency_horizon or self.cfg.steps, self.cfg.consistency_steps)
         bc = consistency_loss(self._f(params), self._f(target_params), obs, actions, k_bc, n)
         pi = self.sample(params, obs, k_z)
         qv = q(obs, pi)

@@ -70,7 +70,7 @@ class IDQL(Generative):
 
     name = "idql"
     choices = ("DDPM BC (VP schedule); Q toward G + gamma^n V(s'), V by expectile regression on Q_target "
-               "(in-sample); inference: argmax of the online critic over num_samples candidates")
+               "(in-sample); inference: argmax of the target critic over num_samples candidates")
     in_sample = True
     critic_at_inference = True
 
