@@ -257,6 +257,7 @@ def plot(doc: dict, out: Path, scores: dict | None = None) -> Path:
         raise UserError("no method has a score: pass --scores SCORES.json ({\"METHOD\": success_percent, ...}) "
                         "or measure artifacts from run directories that have summary.json")
     ax.set_xscale("log")
+    ax.margins(x=0.35, y=0.12)  # room for the labels of the slowest and the best points
     ax.set(xlabel="per-action latency (ms, log scale)", ylabel="success (%)", title="success vs latency")
     ax.grid(alpha=0.3)
     fig.tight_layout()
