@@ -327,11 +327,11 @@ def _add_report(sub) -> None:
 
 
 def _run_report(args) -> int:
-    from lac import report, report_table5
+    from lac import report, report_sweep, report_table5
     from lac.atomic import atomic_write_text
 
     at = tuple(int(x) for x in args.at.split(","))
-    run_dirs, specs, planned = report.expand_run_dirs(args.run_dirs)
+    run_dirs, specs, planned = report_sweep.expand_run_dirs(args.run_dirs)
     if not run_dirs:
         from lac.errors import UserError
 
@@ -339,7 +339,7 @@ def _run_report(args) -> int:
     rows = report.collect(run_dirs, at, planned)
     text = report.markdown(rows, at)
     if specs:  # a sweep: the paper's table shapes first
-        text = report.sweep_markdown(rows, specs) + "\n" + text
+        text = report_sweep.sweep_markdown(rows, specs) + "\n" + text
     if any(r["family"] != "deterministic" for r in rows):
         text = report_table5.table5_markdown(rows) + "\n" + text
     print(text)
@@ -348,7 +348,7 @@ def _run_report(args) -> int:
     if args.json:
         payload = {"runs": rows, "seed_means": report.seed_means(rows, at), "table5": report_table5.table5(rows)}
         if specs:
-            tables = report.sweep_tables(rows)
+            tables = report_sweep.sweep_tables(rows)
             payload["tables"] = {"methods": tables["methods"],
                                  "cells": [{"environment": e, "task": t, "method": m, **c}
                                            for (e, t, m), c in tables["cells"].items()],
@@ -358,7 +358,7 @@ def _run_report(args) -> int:
                                  "specs": specs}
         atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")
     if args.plot:
-        draw = report.plot_seed_bands if specs else report.plot
+        draw = report_sweep.plot_seed_bands if specs else report.plot
         print(f"wrote {draw(rows, args.plot, title=args.title)}")
     return 0
 

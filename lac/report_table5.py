@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from lac.report import _env_task, _stats
+from lac.report_sweep import _env_task, _stats
 
 # Table 5: each family's original-critic preset and its LAC-critic preset.
 TABLE5_PAIRS = {"deterministic": ("td3bc", "lac-s"), "fql": ("fql", "fql+lac"), "fawac": ("fawac", "fawac+lac"),

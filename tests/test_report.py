@@ -130,7 +130,7 @@ def _row(env, method, seed, score, steps_done=100, evals=((50, 0.0), (100, 0.0))
 
 
 def test_environment_row_is_mean_and_std_over_seeds_and_table3_compares_with_the_full_configuration(tmp_path):
-    from lac.report import plot_seed_bands, sweep_markdown, sweep_tables
+    from lac.report_sweep import plot_seed_bands, sweep_markdown, sweep_tables
 
     t1, t2 = "puzzle-3x3-play-singletask-task1-v0", "puzzle-3x3-play-singletask-task2-v0"
     other = "cube-single-play-singletask-task1-v0"

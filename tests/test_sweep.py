@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lac import report
+from lac import report, report_sweep
 from lac.sweep import SweepSpecError, expand, load_cells, run_sweep
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
@@ -57,8 +57,8 @@ def table_from_summaries(sweep_dir):
 
 
 def table_from_report(sweep_dir):
-    dirs, _, _ = report.expand_run_dirs([sweep_dir])
-    t = report.sweep_tables(report.collect(dirs))
+    dirs, _, _ = report_sweep.expand_run_dirs([sweep_dir])
+    t = report_sweep.sweep_tables(report.collect(dirs))
     by_method = {m: c for (_, _, m), c in t["cells"].items()}
     names = {c.name.rsplit("-s", 1)[0]: c for c in load_cells(sweep_dir)}
     out = {}
@@ -81,7 +81,7 @@ def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir,
     assert sorted(again["skipped"]) == sorted(result["done"])
     assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*/checkpoints/*.msgpack")} == stamps
     assert table_from_report(sweep_dir) == pytest.approx(table_from_summaries(sweep_dir))
-    text = report.sweep_markdown(report.collect(report.expand_run_dirs([sweep_dir])[0]), ["spec"])
+    text = report_sweep.sweep_markdown(report.collect(report_sweep.expand_run_dirs([sweep_dir])[0]), ["spec"])
     assert "Table 2 shape" in text and "Table 3 shape" in text and "seed 1" in text
 
 
