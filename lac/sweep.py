@@ -129,7 +129,7 @@ def thread_env(cores: int) -> dict:
     """Environment for a run limited to ``cores`` threads (XLA, BLAS, OpenMP)."""
     n = str(max(1, int(cores)))
     flags = os.environ.get("XLA_FLAGS", "")
-    if int(n) == 1 and "xla_cpu_multi_thread_eigen" not in flags:  # XLA's own pool follows the cores pinned
+    if int(n) == 1 and "xla_cpu_multi_thread_eigen" not in flags:
         flags = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
     return {"OMP_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "MKL_NUM_THREADS": n, "XLA_FLAGS": flags,
             "TF_NUM_INTRAOP_THREADS": n}
