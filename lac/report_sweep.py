@@ -46,8 +46,9 @@ def _stats(values: list[float]) -> dict:
 
 
 def sweep_tables(rows: list[dict]) -> dict:
-    """Table 2 (environment/task rows x method columns, mean +- std over seeds), Table 3 (methods against
-    the first, per environment) and per-seed scores. Unfinished runs are counted out and marked."""
+    """Table 2's cells (environment/task rows x method columns, mean +- std over seeds), each environment's
+    mean +- std, and per-seed scores; Table 3 is drawn from the same cells against ``table3_reference``.
+    Unfinished runs are counted out and marked."""
     methods = list(dict.fromkeys(r["method"] for r in rows))
     tasks = list(dict.fromkeys(_env_task(r["env"]) for r in rows))
     cells = {}
