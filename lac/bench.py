@@ -80,6 +80,7 @@ def _artifact_entry(path: Path) -> dict:
              "family": family, "noise_shape": list(noise.get("shape", [])),
              "bytes": Path(policy.source).stat().st_size,
              "env_id": meta.get("env_id"), "training_step": meta.get("training_step"),
+             "parity_max_abs": (meta.get("parity") or {}).get("max_abs"),
              "obs_dim": int(policy.observation_space.shape[0])}
     entry.update(run_score(policy.source))
     return entry

@@ -63,6 +63,7 @@ def test_harness_json_schema_and_table(exported_runs, tmp_path):
     assert methods.count("LAC-S") == 1 and "FBRAC" in methods and "LAC-L" in methods
     art = next(r for r in doc["results"] if r.get("artifact") == "onnx")  # the exported actor (preset tiny)
     assert art["method"] == "LAC (tiny)" and art["source"].endswith("policy.onnx") and art["training_step"] == 30
+    assert 0 <= art["parity_max_abs"] <= 1e-5  # the export's parity, as the artifact records it
     for r in doc["results"]:
         assert 0 <= r["p50_ms"] <= r["p90_ms"] <= r["p99_ms"] and r["mean_ms"] > 0 and r["iters"] == 30
         assert r["speedup_vs_lac_s"] > 0
