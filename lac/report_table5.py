@@ -63,7 +63,7 @@ def table5_markdown(rows: list[dict]) -> str:
            "objective); success % (mean of the last three evaluations) as mean ± std over finished seeds.", "",
            "| environment | task | method | baseline | + LAC critic | gain |", "| --- | --- | --- | --- | --- | --- |"]
     for r in t:
-        gain = "" if r["gain"] is None else f"**{r['gain']:+.1f}**"
+        gain = "" if r["gain"] is None else (f"**{r['gain']:+.1f}**" if r["gain"] > 0 else f"{r['gain']:+.1f}")
         method = FAMILY_TITLE[r["family"]] + (f" {r['variant']}" if r["variant"] else "")
         out.append(f"| {r['environment']} | {r['task']} | {method} | {cell(r['baseline'])} | "
                    f"{cell(r['lac_critic'])} | {gain} |")

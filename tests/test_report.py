@@ -95,6 +95,7 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
     fql = [r for r in table5(rows + alpha) if r["family"] == "fql"]
     assert [(r["variant"], r["gain"]) for r in fql] == [("", 25.0), ("(alpha=3)", -5.0)]
     assert "| FQL (distilled flow) (alpha=3) |" in table5_markdown(rows + alpha)
+    assert "| -5.0 |" in table5_markdown(rows + alpha)  # only a gain is in bold
 
 
 def test_a_run_at_its_last_step_without_its_summary_is_still_running(exported_runs, tmp_path):
