@@ -28,7 +28,7 @@ def expand_run_dirs(paths) -> tuple[list[Path], list[str], dict]:
     return dirs, specs, planned
 
 
-def _env_task(env: str) -> tuple[str, str]:
+def env_task(env: str) -> tuple[str, str]:
     """``puzzle-3x3-play-singletask-task1-v0`` -> ``("puzzle-3x3-play", "task1")``."""
     base = env.replace("-singletask", "")
     parts = base.rsplit("-", 2)
@@ -37,7 +37,8 @@ def _env_task(env: str) -> tuple[str, str]:
     return base, "default"
 
 
-def _stats(values: list[float]) -> dict:
+def seed_stats(values: list[float]) -> dict:
+    """Mean, population std and count of the seeds' values (None for none)."""
     import numpy as np
 
     a = np.asarray(values, float)
@@ -50,21 +51,21 @@ def sweep_tables(rows: list[dict]) -> dict:
     mean +- std, and per-seed scores; Table 3 is drawn from the same cells against ``table3_reference``.
     Unfinished runs are counted out and marked."""
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    tasks = list(dict.fromkeys(_env_task(r["env"]) for r in rows))
+    tasks = list(dict.fromkeys(env_task(r["env"]) for r in rows))
     cells = {}
     for env, task in tasks:
         for m in methods:
-            members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["method"] == m]
+            members = [r for r in rows if env_task(r["env"]) == (env, task) and r["method"] == m]
             if not members:
                 continue
             finished = [r for r in members if r["steps_done"] >= r["steps_planned"]]
             scored = [r for r in finished if r["score"] is not None]
             cells[(env, task, m)] = {
-                **_stats([r["score"] for r in scored]), "seeds": len(members), "finished": len(finished),
+                **seed_stats([r["score"] for r in scored]), "seeds": len(members), "finished": len(finished),
                 "per_seed": {str(r["seed"]): (r["score"] if r in finished else None) for r in members},
                 "unfinished": {str(r["seed"]): r["steps_done"] for r in members if r not in finished},
                 "not_started": [str(r["seed"]) for r in members if not r.get("started", True)],
-                "mean_return": _stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])["mean"],
+                "mean_return": seed_stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])["mean"],
             }
     envs = list(dict.fromkeys(e for e, _ in tasks))
     env_means, env_std = {}, {}
@@ -77,7 +78,7 @@ def sweep_tables(rows: list[dict]) -> dict:
                 # the spread over seeds of each seed's mean over the tasks (seeds finished on every task)
                 seeds = set.intersection(*({k for k, v in c["per_seed"].items() if v is not None} for c in here))
                 if seeds:
-                    env_std[(env, m)] = _stats([sum(c["per_seed"][k] for c in here) / len(here) for k in seeds])["std"]
+                    env_std[(env, m)] = seed_stats([sum(c["per_seed"][k] for c in here) / len(here) for k in seeds])["std"]
     return {"methods": methods, "tasks": tasks, "cells": cells, "env_means": env_means, "env_std": env_std}
 
 
@@ -188,7 +189,7 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
             ax.axis("off")
     for (env, task), ax in places.items():
         for m in t["methods"]:
-            members = [r for r in rows if _env_task(r["env"]) == (env, task) and r["method"] == m and r["evals"]]
+            members = [r for r in rows if env_task(r["env"]) == (env, task) and r["method"] == m and r["evals"]]
             if not members:
                 continue
             steps = sorted({s for r in members for s, _ in r["evals"]})

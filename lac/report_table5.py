@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from lac.report_sweep import _env_task, _stats
+from lac.report_sweep import env_task, seed_stats
 
 # Table 5: each family's original-critic preset and its LAC-critic preset.
 TABLE5_PAIRS = {"deterministic": ("td3bc", "lac-s"), "fql": ("fql", "fql+lac"), "fawac": ("fawac", "fawac+lac"),
@@ -14,10 +14,10 @@ FAMILY_TITLE = {"deterministic": "TD3+BC (deterministic)", "fql": "FQL (distille
 def table5(rows: list[dict]) -> list[dict]:
     """Per task and family: the original critic's and the LAC critic's score (mean over finished seeds), the gain."""
     out = []
-    for env, task in dict.fromkeys(_env_task(r["env"]) for r in rows):
+    for env, task in dict.fromkeys(env_task(r["env"]) for r in rows):
         for fam, (own, lac) in TABLE5_PAIRS.items():
             # a sweep's grid variants of a preset ("fql (alpha=3)") pair with the same variant of the other
-            here = [r for r in rows if _env_task(r["env"]) == (env, task) and r["preset"] in (own, lac)]
+            here = [r for r in rows if env_task(r["env"]) == (env, task) and r["preset"] in (own, lac)]
             for variant in dict.fromkeys(_variant(r) for r in here):
                 entry = _pair(here, own, lac, variant)
                 if entry is not None:
@@ -37,9 +37,9 @@ def _pair(here: list[dict], own: str, lac: str, variant: str) -> dict | None:
         members = [r for r in here if r["preset"] == preset and _variant(r) == variant]
         done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
         returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
-        cells[side] = {"preset": preset, **_stats([r["score"] for r in done]), "seeds": len(members),
+        cells[side] = {"preset": preset, **seed_stats([r["score"] for r in done]), "seeds": len(members),
                        "started": sum(r.get("started", True) for r in members),
-                       "return_mean": _stats(returns)["mean"], "commands": [r["command"] for r in members]}
+                       "return_mean": seed_stats(returns)["mean"], "commands": [r["command"] for r in members]}
     if not (cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]):
         return None
     a, b = cells["baseline"]["mean"], cells["lac_critic"]["mean"]
