@@ -6,7 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
-from lac.config import Config, make_config
+from lac.config import RESUME_SETTINGS, Config, make_config
 from lac.errors import UserError
 from lac.train import final_score, load_config, read_jsonl
 
@@ -83,13 +83,17 @@ def _last_logs(metrics: list[dict]) -> dict:
 
 
 def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[dict]:
-    """One row per run directory. ``planned`` maps a sweep cell's run directory that does not exist yet to its
-    Config (from ``expand_run_dirs``): its row says "not started", so a table marks the cell unfinished."""
+    """One row per run directory. ``planned`` maps a sweep cell's run directory to its Config (from
+    ``expand_run_dirs``): a cell not started yet is a "not started" row, and a started one counts as finished
+    only at the sweep's steps (a run the sweep will extend, e.g. one copied from a shorter sweep, is unfinished)."""
     planned = planned or {}
     rows = []
     for d in run_dirs:
         d = Path(d)
-        cfg = planned[str(d)] if str(d) in planned else load_config(d)
+        started = str(d) not in planned or (d / "config.json").exists()
+        cfg = load_config(d) if started else planned[str(d)]
+        if started and str(d) in planned:  # what the sweep resumes it with (as lac.sweep.run_cell does)
+            cfg = dataclasses.replace(cfg, **{k: getattr(planned[str(d)], k) for k in RESUME_SETTINGS})
         evals = read_jsonl(d / "eval.jsonl")
         metrics = read_jsonl(d / "metrics.jsonl")
         meta = json.loads((d / "metadata.json").read_text()) if (d / "metadata.json").exists() else {}
@@ -117,7 +121,7 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
             "command": reproduce_command(cfg, d),
             "configuration": configuration_key(cfg),
             "method": method_label(cfg),
-            "started": str(d) not in planned,
+            "started": started,
         }
         rows.append(row)
     return rows

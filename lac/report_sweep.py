@@ -10,7 +10,7 @@ from lac.report import seed_label
 
 def expand_run_dirs(paths) -> tuple[list[Path], list[str], dict]:
     """Run directories from run directories and sweep directories (every cell of a sweep, started or not);
-    the sweep specs met (their text); and the Config of each cell not started yet, by its run directory."""
+    the sweep specs met (their text); and each sweep cell's planned Config, by its run directory."""
     from lac.config import Config
     from lac.sweep import is_sweep_dir, load_cells
 
@@ -21,8 +21,7 @@ def expand_run_dirs(paths) -> tuple[list[Path], list[str], dict]:
             for c in load_cells(p):
                 d = p / "runs" / c.name
                 dirs.append(d)
-                if not (d / "config.json").exists():
-                    planned[str(d)] = Config.from_dict(c.config)
+                planned[str(d)] = Config.from_dict(c.config)
         else:
             dirs.append(p)
     return dirs, specs, planned

@@ -39,6 +39,7 @@ from lac.errors import UserError
 from lac.sweep_spec import Cell, SweepSpecError, expand, read_spec  # noqa: F401  (re-exported)
 
 BUSY_EXIT = 75  # the run directory is being trained by another process
+CONFLICT_EXIT = 65  # the run directory holds a run of another configuration (a retry cannot help)
 
 
 # ---- the sweep directory ---------------------------------------------------------------------
@@ -80,6 +81,16 @@ def _learning(cfg: dict) -> dict:
     from lac.config import RESUME_SETTINGS
 
     return {k: v for k, v in cfg.items() if k not in RESUME_SETTINGS}
+
+
+def config_conflicts(cell_config: dict, saved: dict) -> list[str]:
+    """The learning fields in which a started run's saved config differs from its cell's (a copied or edited
+    run directory). A cell's unset CAC horizon matches the horizon its run resolved when it started."""
+    want, have = _learning(_with_defaults(cell_config)), _learning(_with_defaults(saved))
+    if want.get("consistency_horizon") is None:
+        want.pop("consistency_horizon", None)
+        have.pop("consistency_horizon", None)
+    return sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
 
 
 def load_cells(sweep_dir) -> list[Cell]:
@@ -164,6 +175,13 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
         return 0
     if state == "partial":  # the spec's steps, evaluation and bookkeeping reach the resumed run
         from lac.config import RESUME_SETTINGS
+
+        conflicts = config_conflicts(cell.config, json.loads((run_dir / "config.json").read_text()))
+        if conflicts:
+            print(f"error: {run_dir} holds a run whose {', '.join(conflicts[:4])} differ from this cell's; the sweep "
+                  f"does not resume it as this cell. Move the directory away and run the sweep again",
+                  file=sys.stderr)
+            return CONFLICT_EXIT
 
         train(run_dir=run_dir, resume=True, settings={k: cell.config[k] for k in RESUME_SETTINGS if k in cell.config})
     else:
@@ -294,7 +312,7 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
                 _last_error(sweep_dir / "logs" / f"{name}.log")
             failed[name] = error
             entry.update(state="failed", error=error, exit_code=rc)
-            again = rc != BUSY_EXIT and attempts[name] <= retries
+            again = rc not in (BUSY_EXIT, CONFLICT_EXIT) and attempts[name] <= retries
             state[name] = "queued" if again else "failed"
             view.write(f"failed {name} (attempt {attempts[name]}, exit {rc}): {error}"
                        + ("; retrying" if again else ""), log)
@@ -337,7 +355,7 @@ def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, 
                     slot = free.pop(0)
                     attempts[name] += 1
                     logf = open(sweep_dir / "logs" / f"{name}.log", "a")
-                    env = {**os.environ, **thread_env(len(slots[slot]))}
+                    env = {**os.environ, **thread_env(len(slots[slot])), "LAC_SWEEP_ENGINE": "local"}
                     proc = subprocess.Popen(cell_command(sweep_dir, name, slots[slot], parent=os.getpid()),
                                             stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
                     running[name] = (proc, slot, logf)
@@ -375,7 +393,7 @@ def _ray(cells, sweep_dir, state, attempts, finish, view, cpus_per_run, gpus_per
     if not ray.is_initialized():
         ray.init(address=address, log_to_driver=False, include_dashboard=False)
     task = ray.remote(num_cpus=cpus_per_run, num_gpus=gpus_per_run, max_retries=0)(_ray_task)
-    env = thread_env(int(max(1, cpus_per_run)))
+    env = {**thread_env(int(max(1, cpus_per_run))), "LAC_SWEEP_ENGINE": "ray"}
     pending = {}
 
     def submit(name):

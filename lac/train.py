@@ -5,6 +5,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
+import socket
 import time
 from pathlib import Path
 
@@ -178,6 +180,14 @@ def final_return(evals: list[dict]) -> float | None:
     return float(np.mean([e["return_mean"] for e in evals[-3:]])) if evals else None
 
 
+def training_segment(run_dir: Path, start: int) -> dict:
+    """Where and how one start or resume of a run trained: a run's metadata keeps one entry per segment
+    (``engine``: the sweep engine that launched it, ``lac sweep`` sets ``LAC_SWEEP_ENGINE``; None otherwise)."""
+    return {"from_step": int(start), "run_dir": str(run_dir), "host": socket.gethostname(),
+            "engine": os.environ.get("LAC_SWEEP_ENGINE") or None, "lac_version": __version__,
+            "device": str(jax.devices()[0]), "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+
+
 def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: bool = False,
           steps: int | None = None, progress: bool | None = None, log=print,
           checkpoint_file: str | Path | None = None, settings: dict | None = None) -> dict:
@@ -218,7 +228,7 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
                            reward_scale=run.metadata["reward_scale"])
     counts = agent.param_counts(state)
     run.metadata["param_counts"] = counts
-    start, evals, wall_before = 0, [], 0.0
+    start, evals, wall_before, before = 0, [], 0.0, {}
     if resume and (run_dir / "metadata.json").exists():
         before = json.loads((run_dir / "metadata.json").read_text())
         if before.get("support") != run.metadata["support"] or before.get("reward_scale") != run.metadata["reward_scale"]:
@@ -240,6 +250,7 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
             log(f"no checkpoint in {ckpt_dir}: starting {run_dir} from step 0")
         _truncate_jsonl(run_dir / "metrics.jsonl", start)
         _truncate_jsonl(run_dir / "eval.jsonl", start)
+    run.metadata["history"] = [*before.get("history", []), training_segment(run_dir, start)]
     atomic_write_text(run_dir / "config.json", cfg.to_json() + "\n")
     atomic_write_text(run_dir / "metadata.json", json.dumps(run.metadata, indent=2) + "\n")
     log(f"run {run_dir}: critic {counts['critic']:,} params ({cfg.critic}, {cfg.critic_loss}, x{cfg.critic_ensemble}), "

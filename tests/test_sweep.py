@@ -81,6 +81,8 @@ def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir,
     assert sorted(again["skipped"]) == sorted(result["done"])
     assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*/checkpoints/*.msgpack")} == stamps
     assert table_from_report(sweep_dir) == pytest.approx(table_from_summaries(sweep_dir))
+    assert {h["engine"] for m in sweep_dir.glob("runs/*/metadata.json") for h in json.loads(m.read_text())["history"]} \
+        == {"local"}
     text = report_sweep.sweep_markdown(report.collect(report_sweep.expand_run_dirs([sweep_dir])[0]), ["spec"])
     assert "Table 2 shape" in text and "Table 3 shape" in text and "seed 1" in text
 
@@ -98,6 +100,8 @@ def test_ray_engine(tiny_data_dir, tmp_path):
     for name in result["done"]:
         summary = json.loads((tmp_path / "sweep" / "runs" / name / "summary.json").read_text())
         assert summary["steps"] == 30 and summary["score"] is not None
+        history = json.loads((tmp_path / "sweep" / "runs" / name / "metadata.json").read_text())["history"]
+        assert [(h["from_step"], h["engine"]) for h in history] == [(0, "ray")]
 
 
 def _pids_of(pattern):
@@ -151,6 +155,29 @@ def test_a_failing_run_is_reported_and_the_others_finish(tiny_data_dir, tmp_path
     r = subprocess.run([sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(tmp_path / "sweep"),
                         "--no-progress"], capture_output=True, text=True)
     assert r.returncode == 1 and "1 failed" in r.stdout and "is not in" in r.stdout
+
+
+def test_a_run_directory_of_another_configuration_is_not_resumed_as_the_cell(tmp_path):
+    """A copied or edited run directory whose learning fields differ from its cell's fails without a retry and
+    keeps its files; steps, evaluation and an unset CAC horizon (resolved when the run started) do not count."""
+    from lac.sweep import config_conflicts, prepare
+
+    spec = write_spec(tmp_path / "spec.toml", tmp_path, grid="n_step = [4]", seeds="[0]")
+    (cell,), _ = prepare(spec, tmp_path / "sweep")
+    assert config_conflicts(cell.config, {**cell.config, "steps": 100, "eval_every": 50}) == []
+    assert config_conflicts(cell.config, {**cell.config, "seed": 1, "n_step": 1}) == ["n_step", "seed"]
+    cac = {**cell.config, "family": "cac", "consistency_horizon": None}
+    assert config_conflicts(cac, {**cac, "consistency_horizon": 20000}) == []
+    assert config_conflicts({**cac, "consistency_horizon": 500}, {**cac, "consistency_horizon": 20000}) == \
+        ["consistency_horizon"]
+    run_dir = tmp_path / "sweep" / "runs" / cell.name
+    run_dir.mkdir(parents=True)
+    (run_dir / "config.json").write_text(json.dumps({**cell.config, "seed": 3}))
+    result = run_sweep(spec, tmp_path / "sweep", progress=False, log=lambda *_: None)
+    assert result["done"] == [] and "seed differ from this cell's" in result["failed"][cell.name]
+    status = json.loads((tmp_path / "sweep" / "status.json").read_text())
+    assert status[cell.name]["attempts"] == 1  # the spec allows a retry; it cannot help here
+    assert json.loads((run_dir / "config.json").read_text())["seed"] == 3 and not (run_dir / "checkpoints").exists()
 
 
 @pytest.mark.parametrize("spec, match", [
@@ -244,3 +271,25 @@ def test_report_shows_a_cell_not_started_as_not_started(exported_runs, tmp_path,
     rows = json.loads((tmp_path / "r.json").read_text())["runs"]
     assert sorted(r["run"] for r in rows) == sorted(c.name for c in cells)
     assert [r["run"] for r in rows if r["started"]] == [started]
+
+
+def test_a_started_cell_is_finished_only_at_the_sweeps_steps(exported_runs, tmp_path, capsys):
+    """A cell's run that stopped short of the sweep's steps (a shorter run copied in, or a spec whose steps were
+    raised) is unfinished in the report, even though its own summary is complete."""
+    import shutil
+
+    from lac.cli import main
+    from lac.sweep import prepare
+
+    sweep = tmp_path / "sweep"
+    spec = write_spec(tmp_path / "spec.toml", tmp_path, grid="n_step = [1]", seeds="[0]")
+    (cell,), _ = prepare(spec, sweep)
+    shutil.copytree(exported_runs["lac-s"]["run_dir"], sweep / "runs" / cell.name)
+    (sweep / "runs" / cell.name / "config.json").write_text(json.dumps(cell.config))  # a finished 30-step run
+    record = json.loads((sweep / "sweep.json").read_text())
+    record["cells"][0]["config"]["steps"] = 60  # the sweep goes on to 60
+    (sweep / "sweep.json").write_text(json.dumps(record))
+    assert main(["report", str(sweep), "--json", str(tmp_path / "r.json")]) == 0
+    assert "unfinished (0/1 seeds done)" in capsys.readouterr().out.split("Table 3 shape")[0]
+    (row,) = json.loads((tmp_path / "r.json").read_text())["runs"]
+    assert row["started"] and row["steps_planned"] == 60 and row["steps_done"] == 30
