@@ -337,6 +337,10 @@ def _run_report(args) -> int:
 
         raise UserError(f"no run directories in {' '.join(args.run_dirs)}")
     rows = report.collect(run_dirs, at, planned)
+    for r in rows:
+        if r.get("conflicts"):
+            print(f"warning: {r['run_dir']} differs from its sweep cell in {', '.join(r['conflicts'][:4])}; it is "
+                  f"reported as the run it is, and `lac sweep` will not resume it", file=sys.stderr)
     text = report.markdown(rows, at)
     if specs:  # a sweep: the paper's table shapes first
         text = report_sweep.sweep_markdown(rows, specs) + "\n" + text

@@ -49,7 +49,8 @@ _NOT_CONFIGURATION = {"seed", "steps", "progress", "data_dir", "generate_data", 
 
 def _as_planned(cfg: Config) -> Config:
     """The run's config as it was asked for: CAC's schedule horizon, resolved to the steps when the run
-    started, counts as unset when it still equals them."""
+    started, counts as unset when it still equals them (a CAC run extended past them, by ``--resume --steps``
+    or a sweep's raised steps, is labelled with its horizon: it learns another schedule than a fresh run)."""
     if cfg.consistency_horizon is not None and cfg.consistency_horizon == cfg.steps:
         return dataclasses.replace(cfg, consistency_horizon=None)
     return cfg
@@ -92,7 +93,11 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
         d = Path(d)
         started = str(d) not in planned or (d / "config.json").exists()
         cfg = load_config(d) if started else planned[str(d)]
+        conflicts = []
         if started and str(d) in planned:  # what the sweep resumes it with (as lac.sweep.run_cell does)
+            from lac.sweep import cell_conflicts, sweep_id
+
+            conflicts = cell_conflicts(d, json.loads(planned[str(d)].to_json()), sweep_id(d.parent.parent))
             cfg = dataclasses.replace(cfg, **{k: getattr(planned[str(d)], k) for k in RESUME_SETTINGS})
         evals = read_jsonl(d / "eval.jsonl")
         metrics = read_jsonl(d / "metrics.jsonl")
@@ -122,6 +127,7 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
             "configuration": configuration_key(cfg),
             "method": method_label(cfg),
             "started": started,
+            "conflicts": conflicts,  # learning fields in which a sweep cell's run differs from the cell
         }
         rows.append(row)
     return rows

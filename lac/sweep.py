@@ -32,6 +32,7 @@ import signal
 import subprocess
 import sys
 import time
+import uuid
 from pathlib import Path
 
 from lac.atomic import atomic_write_text
@@ -64,8 +65,9 @@ def prepare(spec_path, sweep_dir) -> tuple[list[Cell], dict]:
     (sweep_dir / "runs").mkdir(parents=True, exist_ok=True)
     (sweep_dir / "logs").mkdir(exist_ok=True)
     atomic_write_text(sweep_dir / "spec.toml", text)
-    atomic_write_text(record, json.dumps({"spec": spec, "cells": [dataclasses.asdict(c) for c in cells]},
-                                         indent=2) + "\n")
+    ident = json.loads(record.read_text()).get("id") if record.exists() else None
+    atomic_write_text(record, json.dumps({"id": ident or uuid.uuid4().hex, "spec": spec,
+                                          "cells": [dataclasses.asdict(c) for c in cells]}, indent=2) + "\n")
     return cells, spec
 
 
@@ -83,14 +85,36 @@ def _learning(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k not in RESUME_SETTINGS}
 
 
-def config_conflicts(cell_config: dict, saved: dict) -> list[str]:
+def config_conflicts(cell_config: dict, saved: dict, history: list | None = None,
+                     sweep_id: str | None = None) -> list[str]:
     """The learning fields in which a started run's saved config differs from its cell's (a copied or edited
-    run directory). A cell's unset CAC horizon matches the horizon its run resolved when it started."""
+    run directory). A cell's unset CAC horizon is resolved by its run when it starts (to its steps then):
+    a saved horizon matches it if it equals the cell's steps, or if this sweep started the run (its steps
+    raised since), or if the run's start is not recorded in ``history`` (runs from before it was kept)."""
     want, have = _learning(_with_defaults(cell_config)), _learning(_with_defaults(saved))
     if want.get("consistency_horizon") is None:
-        want.pop("consistency_horizon", None)
-        have.pop("consistency_horizon", None)
+        horizon = have.get("consistency_horizon")
+        origin = history[0] if history and history[0].get("from_step") == 0 else None
+        if horizon is None or horizon == cell_config.get("steps") or origin is None \
+                or origin.get("sweep_id") == sweep_id:
+            want.pop("consistency_horizon", None)
+            have.pop("consistency_horizon", None)
     return sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
+
+
+def cell_conflicts(run_dir: Path, cell_config: dict, sweep_id: str | None) -> list[str]:
+    """``config_conflicts`` of the run in ``run_dir`` (finished or not) against its cell; [] if none started."""
+    if not (run_dir / "config.json").exists():
+        return []
+    meta = run_dir / "metadata.json"
+    history = json.loads(meta.read_text()).get("history") if meta.exists() else None
+    return config_conflicts(cell_config, json.loads((run_dir / "config.json").read_text()), history, sweep_id)
+
+
+def sweep_id(sweep_dir) -> str | None:
+    """The id ``prepare`` gave the sweep directory (a run's history records the sweep that trained it)."""
+    record = Path(sweep_dir) / "sweep.json"
+    return json.loads(record.read_text()).get("id") if record.exists() else None
 
 
 def load_cells(sweep_dir) -> list[Cell]:
@@ -170,18 +194,19 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     from lac.train import train
 
     cfg = Config.from_dict(cell.config)
+    ident = sweep_id(sweep_dir)
+    conflicts = cell_conflicts(run_dir, cell.config, ident)
+    if conflicts:
+        print(f"error: {run_dir} holds a run that differs from this cell in {', '.join(conflicts[:4])}; the sweep "
+              f"neither resumes it nor counts it as this cell. Move the directory away and run the sweep again",
+              file=sys.stderr)
+        return CONFLICT_EXIT
     state = run_state(run_dir, cfg.steps)
     if state == "done":
         return 0
+    os.environ["LAC_SWEEP_ID"] = ident or ""  # the run's history records which sweep trained it
     if state == "partial":  # the spec's steps, evaluation and bookkeeping reach the resumed run
         from lac.config import RESUME_SETTINGS
-
-        conflicts = config_conflicts(cell.config, json.loads((run_dir / "config.json").read_text()))
-        if conflicts:
-            print(f"error: {run_dir} holds a run whose {', '.join(conflicts[:4])} differ from this cell's; the sweep "
-                  f"does not resume it as this cell. Move the directory away and run the sweep again",
-                  file=sys.stderr)
-            return CONFLICT_EXIT
 
         train(run_dir=run_dir, resume=True, settings={k: cell.config[k] for k in RESUME_SETTINGS if k in cell.config})
     else:
@@ -284,8 +309,11 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
     retries = spec.get("retries", 1)
     status = _read_status(sweep_dir)
     state = {}
-    for c in cells:
-        state[c.name] = "done" if run_state(sweep_dir / "runs" / c.name, c.config["steps"]) == "done" else "queued"
+    ident = sweep_id(sweep_dir)
+    for c in cells:  # a run of another configuration is not this cell's: its process reports the conflict
+        run_dir = sweep_dir / "runs" / c.name
+        finished = run_state(run_dir, c.config["steps"]) == "done" and not cell_conflicts(run_dir, c.config, ident)
+        state[c.name] = "done" if finished else "queued"
     skipped = [n for n, s in state.items() if s == "done"]
     log(f"sweep {sweep_dir}: {len(cells)} runs, {len(skipped)} already finished, "
         f"{len(cells) - len(skipped)} to run on the {engine} engine")

@@ -182,9 +182,11 @@ def final_return(evals: list[dict]) -> float | None:
 
 def training_segment(run_dir: Path, start: int) -> dict:
     """Where and how one start or resume of a run trained: a run's metadata keeps one entry per segment
-    (``engine``: the sweep engine that launched it, ``lac sweep`` sets ``LAC_SWEEP_ENGINE``; None otherwise)."""
-    return {"from_step": int(start), "run_dir": str(run_dir), "host": socket.gethostname(),
-            "engine": os.environ.get("LAC_SWEEP_ENGINE") or None, "lac_version": __version__,
+    (``engine`` and ``sweep_id``: the sweep engine and sweep directory that launched it, as ``lac sweep`` sets
+    ``LAC_SWEEP_ENGINE`` and ``LAC_SWEEP_ID``; None otherwise)."""
+    return {"from_step": int(start), "run_dir": str(Path(run_dir).resolve()), "host": socket.gethostname(),
+            "engine": os.environ.get("LAC_SWEEP_ENGINE") or None, "sweep_id": os.environ.get("LAC_SWEEP_ID") or None,
+            "lac_version": __version__,
             "device": str(jax.devices()[0]), "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
 
 

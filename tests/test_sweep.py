@@ -81,8 +81,9 @@ def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir,
     assert sorted(again["skipped"]) == sorted(result["done"])
     assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*/checkpoints/*.msgpack")} == stamps
     assert table_from_report(sweep_dir) == pytest.approx(table_from_summaries(sweep_dir))
-    assert {h["engine"] for m in sweep_dir.glob("runs/*/metadata.json") for h in json.loads(m.read_text())["history"]} \
-        == {"local"}
+    ident = json.loads((sweep_dir / "sweep.json").read_text())["id"]
+    assert {(h["engine"], h["sweep_id"]) for m in sweep_dir.glob("runs/*/metadata.json")
+            for h in json.loads(m.read_text())["history"]} == {("local", ident)}
     text = report_sweep.sweep_markdown(report.collect(report_sweep.expand_run_dirs([sweep_dir])[0]), ["spec"])
     assert "Table 2 shape" in text and "Table 3 shape" in text and "seed 1" in text
 
@@ -157,27 +158,52 @@ def test_a_failing_run_is_reported_and_the_others_finish(tiny_data_dir, tmp_path
     assert r.returncode == 1 and "1 failed" in r.stdout and "is not in" in r.stdout
 
 
-def test_a_run_directory_of_another_configuration_is_not_resumed_as_the_cell(tmp_path):
-    """A copied or edited run directory whose learning fields differ from its cell's fails without a retry and
-    keeps its files; steps, evaluation and an unset CAC horizon (resolved when the run started) do not count."""
-    from lac.sweep import config_conflicts, prepare
+def test_a_run_directory_of_another_configuration_is_not_resumed_as_the_cell(tmp_path, capsys):
+    """A copied or edited run directory whose learning fields differ from its cell's, finished or not, fails
+    without a retry and keeps its files; steps, evaluation and fields added to Config later do not count."""
+    from lac.cli import main
+    from lac.sweep import config_conflicts, prepare, sweep_id
 
     spec = write_spec(tmp_path / "spec.toml", tmp_path, grid="n_step = [4]", seeds="[0]")
     (cell,), _ = prepare(spec, tmp_path / "sweep")
     assert config_conflicts(cell.config, {**cell.config, "steps": 100, "eval_every": 50}) == []
     assert config_conflicts(cell.config, {**cell.config, "seed": 1, "n_step": 1}) == ["n_step", "seed"]
-    cac = {**cell.config, "family": "cac", "consistency_horizon": None}
-    assert config_conflicts(cac, {**cac, "consistency_horizon": 20000}) == []
-    assert config_conflicts({**cac, "consistency_horizon": 500}, {**cac, "consistency_horizon": 20000}) == \
-        ["consistency_horizon"]
+    older = {k: v for k, v in cell.config.items() if k != "consistency_sample_steps"}  # written before it existed
+    assert config_conflicts(cell.config, older) == []
     run_dir = tmp_path / "sweep" / "runs" / cell.name
     run_dir.mkdir(parents=True)
     (run_dir / "config.json").write_text(json.dumps({**cell.config, "seed": 3}))
+    (run_dir / "summary.json").write_text(json.dumps({"steps": cell.config["steps"], "score": 0.5}))  # "finished"
     result = run_sweep(spec, tmp_path / "sweep", progress=False, log=lambda *_: None)
-    assert result["done"] == [] and "seed differ from this cell's" in result["failed"][cell.name]
+    assert result["done"] == [] and result["skipped"] == [] and "differs from this cell in seed" in \
+        result["failed"][cell.name]
     status = json.loads((tmp_path / "sweep" / "status.json").read_text())
     assert status[cell.name]["attempts"] == 1  # the spec allows a retry; it cannot help here
     assert json.loads((run_dir / "config.json").read_text())["seed"] == 3 and not (run_dir / "checkpoints").exists()
+    assert main(["report", str(tmp_path / "sweep")]) == 0
+    assert f"warning: {run_dir} differs from its sweep cell in seed" in capsys.readouterr().err
+    ident = sweep_id(tmp_path / "sweep")
+    prepare(spec, tmp_path / "sweep")  # the sweep keeps its id when it is prepared again
+    assert sweep_id(tmp_path / "sweep") == ident and len(ident) == 32
+
+
+def test_an_unset_cac_horizon_matches_a_run_this_sweep_started_not_one_copied_in():
+    """CAC's schedule spans the steps its run started with: a cell's unset horizon matches the run's own when
+    that equals the cell's steps, when this sweep started the run, or when the run's start was not recorded."""
+    from lac.config import Config
+    from lac.sweep import config_conflicts
+
+    cell = {**json.loads(Config(family="cac").to_json()), "steps": 100_000}
+    run = {**cell, "consistency_horizon": 20_000}
+    began = lambda sweep: [{"from_step": 0, "sweep_id": sweep}, {"from_step": 20_000, "sweep_id": "this"}]  # noqa
+    assert config_conflicts(cell, {**cell, "consistency_horizon": 100_000}, began("other"), "this") == []
+    assert config_conflicts(cell, run, began("this"), "this") == []  # this sweep's steps were raised
+    assert config_conflicts(cell, run, began("other"), "this") == ["consistency_horizon"]  # copied in
+    assert config_conflicts(cell, run, began(None), "this") == ["consistency_horizon"]  # a lac train run
+    assert config_conflicts(cell, run, None, "this") == []  # no history: older runs cannot tell
+    assert config_conflicts(cell, run, [{"from_step": 20_000, "sweep_id": "this"}], "this") == []
+    assert config_conflicts({**cell, "consistency_horizon": 500}, run, began("this"), "this") == \
+        ["consistency_horizon"]
 
 
 @pytest.mark.parametrize("spec, match", [

@@ -43,7 +43,7 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, tiny_data_dir):
     # the metadata keeps one entry per start or resume: where it trained and from which step
     history = json.loads((tmp_path / "part" / "metadata.json").read_text())["history"]
     assert [h["from_step"] for h in history] == [0, 40] and all(h["engine"] is None for h in history)
-    assert history[1]["run_dir"] == str(tmp_path / "part") and history[1]["host"]
+    assert history[1]["run_dir"] == str((tmp_path / "part").resolve()) and history[1]["host"]
 
 
 def test_existing_run_dir_is_not_overwritten(tmp_path, tiny_data_dir):
