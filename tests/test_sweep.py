@@ -319,3 +319,46 @@ def test_a_started_cell_is_finished_only_at_the_sweeps_steps(exported_runs, tmp_
     assert "unfinished (0/1 seeds done)" in capsys.readouterr().out.split("Table 3 shape")[0]
     (row,) = json.loads((tmp_path / "r.json").read_text())["runs"]
     assert row["started"] and row["steps_planned"] == 60 and row["steps_done"] == 30
+
+
+def test_a_cac_sweep_whose_steps_are_raised_carries_its_runs_on(tiny_data_dir, tmp_path):
+    """The legitimate case the configuration check must let through: this sweep started the CAC run (its horizon
+    resolved to the first steps), then the spec's steps were raised; the run resumes and keeps its schedule."""
+    def spec(steps):
+        return (tmp_path / "cac.toml").write_text(f"""
+name = "c"
+envs = ["{ENV}"]
+presets = ["tiny"]
+seeds = [0]
+retries = 0
+[set]
+family = "cac"
+steps = {steps}
+data_dir = "{tiny_data_dir}"
+eval_episodes = 0
+log_every = 2
+checkpoint_every = 2
+batch_size = 32
+actor_hidden = [32, 32]
+num_samples = 4
+critic = "mlp"
+critic_width = 32
+critic_depth = 2
+critic_loss = "mse"
+n_step = 1
+critic_ensemble = 2
+q_agg = "min"
+""")
+
+    spec(4)
+    first = run_sweep(tmp_path / "cac.toml", tmp_path / "sweep", progress=False, log=lambda *_: None)
+    (name,) = first["done"]
+    spec(6)
+    again = run_sweep(tmp_path / "cac.toml", tmp_path / "sweep", progress=False, log=lambda *_: None)
+    assert again["done"] == [name] and not again["failed"] and again["skipped"] == []
+    run_dir = tmp_path / "sweep" / "runs" / name
+    saved = json.loads((run_dir / "config.json").read_text())
+    assert saved["steps"] == 6 and saved["consistency_horizon"] == 4
+    ident = json.loads((tmp_path / "sweep" / "sweep.json").read_text())["id"]
+    history = json.loads((run_dir / "metadata.json").read_text())["history"]
+    assert [(h["from_step"], h["sweep_id"]) for h in history] == [(0, ident), (4, ident)]
