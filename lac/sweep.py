@@ -170,8 +170,23 @@ def thread_env(cores: int) -> dict:
             "TF_NUM_INTRAOP_THREADS": n}
 
 
+def keep_niceness() -> None:
+    """Carry this process's nice value to its autogroup (Linux). A run is its own session, hence its own
+    autogroup, and the scheduler shares the CPU between autogroups by the group's nice value, not the
+    process's: without this, ``nice lac sweep`` would not yield to the machine's other work."""
+    niceness = os.nice(0)
+    if niceness <= 0:
+        return
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(niceness))
+    except OSError:  # no autogroup scheduling here: the process's nice value is what counts
+        pass
+
+
 def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     """Train (or resume, or skip) one cell; the exit code of the ``_cell`` process."""
+    keep_niceness()
     if cpus:
         try:
             os.sched_setaffinity(0, set(cpus))

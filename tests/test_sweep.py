@@ -362,3 +362,12 @@ q_agg = "min"
     ident = json.loads((tmp_path / "sweep" / "sweep.json").read_text())["id"]
     history = json.loads((run_dir / "metadata.json").read_text())["history"]
     assert [(h["from_step"], h["sweep_id"]) for h in history] == [(0, ident), (4, ident)]
+
+
+def test_a_run_started_under_nice_keeps_its_niceness_in_its_own_session():
+    """A run is its own session (its own autogroup on Linux): ``nice lac sweep`` must still yield the CPU."""
+    code = ("import os; from lac.sweep import keep_niceness; keep_niceness(); p = '/proc/self/autogroup'; "
+            "print(os.nice(0), open(p).read().split()[-1] if os.path.exists(p) else 'none')")
+    out = subprocess.run(["nice", "-n", "7", sys.executable, "-c", code], capture_output=True, text=True,
+                         start_new_session=True, check=True).stdout.split()
+    assert out[0] == "7" and out[1] in ("7", "none"), out  # "none": no autogroups, the nice value alone counts
