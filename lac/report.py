@@ -94,8 +94,8 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
         started = str(d) not in planned or (d / "config.json").exists()
         cfg = load_config(d) if started else planned[str(d)]
         conflicts = []
-        if started and str(d) in planned:  # what the sweep resumes it with (as lac.sweep.run_cell does)
-            from lac.sweep import cell_conflicts, sweep_id
+        if started and str(d) in planned:  # what the sweep resumes it with (as lac.sweep_cell.run_cell does)
+            from lac.sweep_cell import cell_conflicts, sweep_id
 
             conflicts = cell_conflicts(d, json.loads(planned[str(d)].to_json()), sweep_id(d.parent.parent))
             cfg = dataclasses.replace(cfg, **{k: getattr(planned[str(d)], k) for k in RESUME_SETTINGS})

@@ -12,7 +12,7 @@ def expand_run_dirs(paths) -> tuple[list[Path], list[str], dict]:
     """Run directories from run directories and sweep directories (every cell of a sweep, started or not);
     the sweep specs met (their text); and each sweep cell's planned Config, by its run directory."""
     from lac.config import Config
-    from lac.sweep import is_sweep_dir, load_cells
+    from lac.sweep_cell import is_sweep_dir, load_cells
 
     dirs, specs, planned = [], [], {}
     for p in map(Path, paths):

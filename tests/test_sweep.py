@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 from lac import report, report_sweep
-from lac.sweep import SweepSpecError, expand, load_cells, run_sweep
+from lac.sweep import SweepSpecError, expand, run_sweep
+from lac.sweep_cell import load_cells
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
 
@@ -127,14 +128,14 @@ def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
         time.sleep(0.2)
     assert short_done and ckpts, "the sweep did not get going"
     finished = {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30-*/summary.json")}
-    victims = [p for name in long_runs for p in _pids_of(f"lac.sweep _cell {sweep_dir} puzzle-3x3-{name}")]
+    victims = [p for name in long_runs for p in _pids_of(f"lac.sweep_cell _cell {sweep_dir} puzzle-3x3-{name}")]
     assert victims
     os.kill(victims[0], signal.SIGKILL)  # one run dies...
     time.sleep(1.0)
     os.killpg(driver.pid, signal.SIGKILL)  # ...then the driver
     driver.wait()
     time.sleep(1.0)
-    assert _pids_of(f"lac.sweep _cell {sweep_dir}") == []  # no orphan trains on
+    assert _pids_of(f"lac.sweep_cell _cell {sweep_dir}") == []  # no orphan trains on
     result = run_sweep(spec, sweep_dir, jobs=2, progress=False, log=lambda *_: None)
     assert len(result["done"]) == 2 and not result["failed"]
     assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*steps30-*/summary.json")} == finished
@@ -162,7 +163,8 @@ def test_a_run_directory_of_another_configuration_is_not_resumed_as_the_cell(tmp
     """A copied or edited run directory whose learning fields differ from its cell's, finished or not, fails
     without a retry and keeps its files; steps, evaluation and fields added to Config later do not count."""
     from lac.cli import main
-    from lac.sweep import config_conflicts, prepare, sweep_id
+    from lac.sweep import prepare
+    from lac.sweep_cell import config_conflicts, sweep_id
 
     spec = write_spec(tmp_path / "spec.toml", tmp_path, grid="n_step = [4]", seeds="[0]")
     (cell,), _ = prepare(spec, tmp_path / "sweep")
@@ -191,7 +193,7 @@ def test_an_unset_cac_horizon_matches_a_run_this_sweep_started_not_one_copied_in
     """CAC's schedule spans the steps its run started with: a cell's unset horizon matches the run's own when
     that equals the cell's steps, when this sweep started the run, or when the run's start was not recorded."""
     from lac.config import Config
-    from lac.sweep import config_conflicts
+    from lac.sweep_cell import config_conflicts
 
     cell = {**json.loads(Config(family="cac").to_json()), "steps": 100_000}
     run = {**cell, "consistency_horizon": 20_000}
@@ -366,8 +368,19 @@ q_agg = "min"
 
 def test_a_run_started_under_nice_keeps_its_niceness_in_its_own_session():
     """A run is its own session (its own autogroup on Linux): ``nice lac sweep`` must still yield the CPU."""
-    code = ("import os; from lac.sweep import keep_niceness; keep_niceness(); p = '/proc/self/autogroup'; "
+    code = ("import os; from lac.sweep_cell import keep_niceness; keep_niceness(); p = '/proc/self/autogroup'; "
             "print(os.nice(0), open(p).read().split()[-1] if os.path.exists(p) else 'none')")
     out = subprocess.run(["nice", "-n", "7", sys.executable, "-c", code], capture_output=True, text=True,
                          start_new_session=True, check=True).stdout.split()
     assert out[0] == "7" and out[1] in ("7", "none"), out  # "none": no autogroups, the nice value alone counts
+
+
+def test_a_process_sharing_its_session_leaves_the_session_autogroup_alone(tmp_path):
+    """Only a session leader renices its autogroup: a child of a shell must not renice the shell's session."""
+    code = ("import os, subprocess, sys; p = '/proc/self/autogroup'; "
+            "child = \"from lac.sweep_cell import keep_niceness; keep_niceness()\"; "
+            "subprocess.run(['nice', '-n', '7', sys.executable, '-c', child], check=True); "
+            "print(os.getsid(0) == os.getpid(), open(p).read().split()[-1] if os.path.exists(p) else 'none')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, start_new_session=True,
+                         check=True).stdout.split()
+    assert out[0] == "True" and out[1] in ("0", "none"), out  # the leader's group keeps nice 0
