@@ -11,7 +11,7 @@ import jax
 import numpy as np
 
 from export.converters import onnx_from_jax, onnx_int8, tflite_from_jax
-from export.parity import TOLERANCE, measure, parity_noise, parity_observations
+from export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
 from lac import __version__
 from lac.atomic import atomic_write_bytes, atomic_write_text
 from lac.errors import UserError
@@ -57,6 +57,23 @@ def _actor_fn(run, state, act_space: dict) -> Callable:
     if not run.agent.family.noise_shape():
         return lambda obs: to_env_action(jnp.clip(policy(obs), -1.0, 1.0), lo, hi)
     return lambda obs, noise: to_env_action(jnp.clip(policy(obs, noise), -1.0, 1.0), lo, hi)
+
+
+def _scored_fn(run, state, act_space: dict) -> Callable:
+    """``(obs, noise) -> (B, N*A + N)``: a ranking family's candidates (in the Box's units) and their scores,
+    the deployed graph before its selection (what ``selection_parity`` explains flips with)."""
+    import jax.numpy as jnp
+
+    from lac.data.own import to_env_action
+
+    scored = run.agent.scored_policy(jax.device_get(state))
+
+    def fn(obs, noise):
+        cand, scores = scored(obs, noise)
+        cand = to_env_action(jnp.clip(cand, -1.0, 1.0), act_space["low"], act_space["high"])
+        return jnp.concatenate([cand.reshape(cand.shape[0], -1), scores], axis=-1)
+
+    return fn
 
 
 def with_input_check(act: Callable) -> Callable:
@@ -253,12 +270,23 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
     parity = measure(ref, runner, obs, noise=noise)
     tol = TOLERANCE[fmt] if tolerance is None else float(tolerance)
     parity.update(tolerance=tol, source=source)
-    if not parity["max_abs"] <= tol:
+    passed = parity["max_abs"] <= tol
+    if not passed and family.critic_at_inference and noise is not None:  # a flip at a near-tie of two scores?
+        scored = _scored_fn(run, state, act_space)
+        _, scored_runner = _convert(scored, fmt, obs_dim, opset, noise_shape=noise_shape)
+        parity["selection"] = selection_parity(ref, runner, jax.jit(scored), scored_runner, obs, noise, act_dim, tol)
+        passed = parity["selection"]["passed"]
+    if not passed:
+        sel = parity.get("selection")
         raise ParityError(
             f"{fmt} export of {run_dir} failed parity: max |exported - JAX| = {parity['max_abs']:.3g} > {tol:g} "
             f"(batch 64: max {parity['batch_64']['max_abs']:.3g}, mean {parity['batch_64']['mean_abs']:.3g}; "
-            f"batch 1: max {parity['batch_1']['max_abs']:.3g}, mean {parity['batch_1']['mean_abs']:.3g}); "
-            f"no artifact was written")
+            f"batch 1: max {parity['batch_1']['max_abs']:.3g}, mean {parity['batch_1']['mean_abs']:.3g})"
+            + ("" if sel is None else
+               f"; candidates max {sel['candidates_max_abs']:.3g}, scores max {sel['scores_max_abs']:.3g} "
+               f"(scale {sel['scores_scale']:.3g}), {sel['unexplained_flips']} of {sel['flips']} differing actions "
+               f"not a near-tie of scores")
+            + "; no artifact was written")
     quantization = None
     if quantize:
         calib, calib_source = calibration_observations(dataset_obs, low, high)

@@ -110,10 +110,17 @@ class LAC:
 
     def sample_actions(self, actor_params, obs, noise=None, critic_params=None) -> jnp.ndarray:
         """The deployed inference (exported as is): deterministic, or with the family's noise as input."""
-        q = None
-        if self.family.critic_at_inference:
-            q = lambda o, a: self.critic_side.q_unstacked(critic_params, o, a, self.cfg.q_agg)  # noqa: E731
-        return self.family.act(actor_params, obs, noise, q)
+        return self.family.act(actor_params, obs, noise, self._inference_q(critic_params))
+
+    def _inference_q(self, critic_params):
+        if not self.family.critic_at_inference:
+            return None
+        return lambda o, a: self.critic_side.q_unstacked(critic_params, o, a, self.cfg.q_agg)
+
+    def scored_policy(self, state: TrainState):
+        """``(obs, noise) -> (candidates, scores)``: what ``policy`` ranks, for a family that ranks candidates."""
+        actor_params, critic_params = state.actor_params, state.critic_target
+        return lambda obs, noise: self.family.scored(actor_params, obs, noise, self._inference_q(critic_params))
 
     def policy(self, state: TrainState):
         """``(obs, noise) -> actions`` with the deployed parameters bound (noise None for deterministic); a

@@ -252,6 +252,11 @@ def _run_export(args) -> int:
           f"mean {par['batch_64']['mean_abs']:.2e}; batch 1 max {par['batch_1']['max_abs']:.2e} "
           f"mean {par['batch_1']['mean_abs']:.2e}"
           + (f" (tolerance {par['tolerance']:g})" if par["tolerance"] is not None else ""))
+    if "selection" in par:
+        sel = par["selection"]
+        print(f"{sel['flips']} actions differ at a near-tie of two candidates' scores (largest score gap "
+              f"{sel['max_flip_gap']:.3g}, within twice the scores' error {sel['scores_max_abs']:.3g}); candidates "
+              f"match to {sel['candidates_max_abs']:.2e}")
     if "quantization" in meta:
         g = meta["quantization"]["gate"]
         print(f"success gate over {g['episodes']} episodes (seed {g['seed']}): int8 {100 * g['int8_success']:.1f}% "

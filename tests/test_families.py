@@ -301,3 +301,25 @@ def test_cac_samples_chains_and_its_critic_picks_among_them():
     direct = cac.consistency_fn(one._f(params), obs, cac.SIGMA_MAX * z[:, 0], jnp.float32(cac.SIGMA_MAX))
     assert one.noise_shape() == (1, 1) and not one.critic_at_inference
     assert np.allclose(one.act(params, obs, z), np.clip(direct, -1, 1))
+
+
+@pytest.mark.parametrize("fam", ["idql", "cac"])
+def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_differ(family_runs, fam):
+    """The deployed action is the best of ``scored_policy``'s candidates, and a gate that the actions fail
+    (here a tolerance no float arithmetic meets) checks the exported candidates and scores themselves."""
+    import re
+
+    from export.artifact import ParityError, export_policy
+    from lac.actors.idql import select_best
+    from lac.train import restore
+
+    straight, _ = family_runs[fam]
+    run, state, _, _ = restore(straight, make_env=False)
+    obs = jnp.asarray(run.train_data.observations[:6], jnp.float32)
+    noise = jax.random.normal(jax.random.PRNGKey(0), (6, *run.agent.family.noise_shape()))
+    assert np.array_equal(np.asarray(select_best(*run.agent.scored_policy(state)(obs, noise))),
+                          np.asarray(run.agent.policy(state)(obs, noise)))
+    with pytest.raises(ParityError, match="candidates max") as err:
+        export_policy(straight, "onnx", out=straight / "strict.onnx", tolerance=1e-12, parity_n=64)
+    cand = float(re.search(r"candidates max ([0-9.e+-]+)", str(err.value)).group(1))
+    assert 0 < cand <= 1e-5 and not (straight / "strict.onnx").exists()

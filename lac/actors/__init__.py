@@ -41,6 +41,11 @@ class Family:
         """The exported inference: ``(B, obs_dim), (B, *noise_shape) -> (B, act_dim)`` in [-1, 1]."""
         raise NotImplementedError
 
+    def scored(self, params, obs, noise, q):
+        """A family that ranks candidates at inference (``critic_at_inference``): its candidates (B, N, A) and
+        their Q scores (B, N), of which ``act`` returns the best; the export gate explains flips with them."""
+        raise NotImplementedError(f"{self.name} does not rank candidates")
+
     def sample(self, params, obs, key, q=None):
         return self.act(params, obs, self.draw(key, obs.shape[0]), q)
 

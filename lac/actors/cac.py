@@ -93,12 +93,15 @@ class CAC(Generative):
         z = jax.random.normal(key, (obs.shape[0], self.cfg.consistency_sample_steps, self.act_dim))
         return self.chain(params, obs, z)
 
+    def scored(self, params, obs, noise, q):
+        obs_n = per_candidate(obs, noise.shape[1])
+        cand = self.chain(params, obs_n, noise)
+        return cand, q(obs_n, cand)
+
     def act(self, params, obs, noise, q=None):
         if self.cfg.num_samples == 1:
             return self.chain(params, obs, noise)
-        obs_n = per_candidate(obs, noise.shape[1])
-        cand = self.chain(params, obs_n, noise)
-        return select_best(cand, q(obs_n, cand))
+        return select_best(*self.scored(params, obs, noise, q))
 
     def bootstrap(self, q_target, params, target_params, obs, key):
         """Maximum-Q backup: max over 10 actions of the target (EMA) actor at s_{t+n}."""

@@ -86,9 +86,12 @@ class IDQL(Generative):
         return ddpm_sample(self.field(params), per_candidate(obs, noise.shape[1]), noise,
                            self.cfg.diffusion_steps)
 
-    def act(self, params, obs, noise, q=None):
+    def scored(self, params, obs, noise, q):
         cand = self.candidates(params, obs, noise)
-        return select_best(cand, q(per_candidate(obs, cand.shape[1]), cand))
+        return cand, q(per_candidate(obs, cand.shape[1]), cand)
+
+    def act(self, params, obs, noise, q=None):
+        return select_best(*self.scored(params, obs, noise, q))
 
     def loss(self, params, target_params, batch, key, q, adv, step=None):
         loss = ddpm_loss(self.field(params), batch["observations"], batch["actions"], key,
