@@ -53,7 +53,7 @@ def measure(reference: Callable, exported: Callable, obs: np.ndarray, batch: int
         "observations": int(len(obs)),
         "batch_64": {"max_abs": float(diff_b.max()), "mean_abs": float(diff_b.mean())},
         "batch_1": {"max_abs": float(diff_1.max()), "mean_abs": float(diff_1.mean()), "count": int(len(out1))},
-        "max_abs": float(max(diff_b.max(), diff_1.max())),
+        "max_abs": float(np.max([diff_b.max(), diff_1.max()])),  # NaN if either is (builtin max would drop it)
     }
 
 
@@ -69,49 +69,62 @@ def _outputs(reference: Callable, exported: Callable, obs: np.ndarray, batch: in
     return ref, out, out1
 
 
+MAX_FLIP_FRACTION = 0.01  # of the gate's action comparisons: near-ties are rare, a flat critic's many are not
+
+
 def selection_parity(reference: Callable, exported: Callable, scored_reference: Callable, scored_exported: Callable,
                      obs: np.ndarray, noise: np.ndarray, act_dim: int, tol: float, batch: int = 64,
                      singles: int = 1000) -> dict:
     """Parity of a family that picks the best of N candidates by Q (IDQL, CAC), whose action can flip at a
     near-tie of two scores however close the engines' arithmetic is.
 
-    ``scored_*`` return the candidates and their scores, flattened to (B, N*A + N). The gate holds if the
+    ``scored_*`` return the candidates and their scores, flattened to (B, N*A + N): the deployed graph
+    without its final selection, converted separately. The gate holds if every output is finite, the
     exported candidates match within ``tol``, the exported scores within ``tol`` relative to the scores'
-    scale, and every row whose action differs by more than ``tol`` is a near-tie: the exported action is one
-    of the reference's candidates (within ``tol``) whose reference score is within twice the measured score
-    error of the best one (the exported graph ranked them the other way round within its error).
+    scale, at most ``MAX_FLIP_FRACTION`` of the actions differ by more than ``tol``, and each of those is a
+    near-tie: the exported action is a reference candidate (or the mean of several, as the selection returns
+    at an exact tie) whose reference score is within 2e of the best, e the largest measured score error
+    (with exported scores within e, picking j over the best b means s_j >= s_b - 2e). This assumes the
+    deployed graph ranks with the scores the scored graph reports; a fault in its selection alone that
+    stays within 2e is not seen.
     """
     ref_a, out_a, out_a1 = _outputs(reference, exported, obs, batch, singles, noise)
     ref_s, out_s, out_s1 = _outputs(scored_reference, scored_exported, obs, batch, singles, noise)
     n = ref_s.shape[1] // (act_dim + 1)
     cand = ref_s[:, : n * act_dim].reshape(len(obs), n, act_dim).astype(np.float64)
     scores = ref_s[:, n * act_dim:].astype(np.float64)
-    cand_err = max(np.abs(out_s[:, : n * act_dim] - ref_s[:, : n * act_dim]).max(),
-                   np.abs(out_s1[:, : n * act_dim] - ref_s[: len(out_s1), : n * act_dim]).max())
-    score_err = max(np.abs(out_s[:, n * act_dim:] - scores).max(),
-                    np.abs(out_s1[:, n * act_dim:] - scores[: len(out_s1)]).max())
+    cand_err = np.max([np.abs(out_s[:, : n * act_dim] - ref_s[:, : n * act_dim]).max(),
+                       np.abs(out_s1[:, : n * act_dim] - ref_s[: len(out_s1), : n * act_dim]).max()])
+    score_err = np.max([np.abs(out_s[:, n * act_dim:] - scores).max(),
+                        np.abs(out_s1[:, n * act_dim:] - scores[: len(out_s1)]).max()])
     scale = max(1.0, float(np.abs(scores).max()))
+    finite = all(np.isfinite(x).all() for x in (ref_a, out_a, out_a1, ref_s, out_s, out_s1))
     flips, unexplained, max_gap = 0, 0, 0.0
     for out in (out_a, out_a1):
-        for r in np.flatnonzero(np.abs(out - ref_a[: len(out)]).max(axis=1) > tol):
+        for r in np.flatnonzero(~(np.abs(out - ref_a[: len(out)]).max(axis=1) <= tol)):  # NaN rows differ too
             flips += 1
             gap = _tie_gap(cand[r], scores[r], out[r], 2 * score_err, tol)
             max_gap = max(max_gap, gap)
             unexplained += not gap <= 2 * score_err
+    fraction = flips / (len(out_a) + len(out_a1))
     return {"candidates_max_abs": float(cand_err), "scores_max_abs": float(score_err), "scores_scale": scale,
-            "flips": int(flips), "unexplained_flips": int(unexplained), "max_flip_gap": float(max_gap),
-            "passed": bool(cand_err <= tol and score_err <= tol * scale and unexplained == 0)}
+            "flips": int(flips), "flip_fraction": float(fraction), "max_flip_fraction": MAX_FLIP_FRACTION,
+            "unexplained_flips": int(unexplained), "max_flip_gap": float(max_gap),
+            "passed": bool(finite and cand_err <= tol and score_err <= tol * scale and unexplained == 0
+                           and fraction <= MAX_FLIP_FRACTION)}
 
 
 def _tie_gap(cand: np.ndarray, scores: np.ndarray, action: np.ndarray, margin: float, tol: float,
              most: int = 10) -> float:
     """How far below the best score the candidates are that ``action`` was picked from: the selection returns
-    the mean of the candidates tied at the top (usually one), so ``action`` is the mean of some subset of the
-    candidates within ``margin`` of the best; inf if it is none (or the near-tie set exceeds ``most``)."""
+    the mean of the candidates tied at the top (usually one), so ``action`` is one candidate within ``margin``
+    of the best or the mean of several; inf if it is neither (means are searched among ``most`` at most)."""
     near = np.flatnonzero(scores >= scores.max() - margin)
-    if len(near) > most:
-        return float("inf")
-    for size in range(1, len(near) + 1):
+    single = near[np.abs(cand[near] - action).max(axis=1) <= tol]
+    if single.size:
+        return float(scores.max() - scores[single].max())
+    near = near[np.argsort(-scores[near])][:most]
+    for size in range(2, len(near) + 1):
         for subset in itertools.combinations(near, size):
             if np.abs(cand[list(subset)].mean(axis=0) - action).max() <= tol:
                 return float(scores.max() - scores[list(subset)].min())

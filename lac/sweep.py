@@ -35,7 +35,7 @@ from pathlib import Path
 from lac.atomic import atomic_write_text
 from lac.errors import UserError
 from lac.sweep_cell import (BUSY_EXIT, CONFLICT_EXIT, _learning, _with_defaults, cell_command, cell_conflicts,
-                            current_step, main, run_state, thread_env)
+                            current_step, main, run_state, sweep_id, thread_env)
 from lac.sweep_spec import Cell, SweepSpecError, expand, read_spec
 
 
@@ -136,7 +136,7 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
     retries = spec.get("retries", 1)
     status = _read_status(sweep_dir)
     state = {}
-    ident = json.loads((sweep_dir / "sweep.json").read_text())["id"]
+    ident = sweep_id(sweep_dir)
     for c in cells:  # a run of another configuration is not this cell's: its process reports the conflict
         run_dir = sweep_dir / "runs" / c.name
         finished = run_state(run_dir, c.config["steps"]) == "done" and not cell_conflicts(run_dir, c.config, ident)

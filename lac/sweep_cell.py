@@ -9,11 +9,13 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import errno
 import fcntl
 import json
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
 from lac.errors import UserError
@@ -129,19 +131,23 @@ def thread_env(cores: int) -> dict:
 
 
 def keep_niceness() -> None:
-    """Carry this process's nice value to its autogroup (Linux). A run is its own session, hence its own
-    autogroup, and the scheduler shares the CPU between autogroups by the group's nice value, not the
+    """Carry this process's nice value to its autogroup (Linux). A local-engine run is its own session, hence
+    its own autogroup, and the scheduler shares the CPU between autogroups by the group's nice value, not the
     process's: without this, ``nice lac sweep`` would not yield to the machine's other work. Only a session
-    leader does it: a process that shares its session's autogroup (a test calling ``run_cell``, a shell) would
-    renice every other process of that session."""
+    leader does it: a process that shares its session's autogroup (a Ray worker's task, a test calling
+    ``run_cell``, a shell) would renice every other process of that session."""
     niceness = os.nice(0)
     if niceness <= 0 or os.getsid(0) != os.getpid():
         return
-    try:
-        with open("/proc/self/autogroup", "w") as f:
-            f.write(str(niceness))
-    except OSError:  # no autogroup scheduling here: the process's nice value is what counts
-        pass
+    for _ in range(30):  # without CAP_SYS_ADMIN the kernel takes one autogroup renice per 100 ms (EAGAIN)
+        try:
+            with open("/proc/self/autogroup", "w") as f:
+                f.write(str(niceness))
+            return
+        except OSError as e:  # other errors: no autogroup scheduling here, the process's nice value counts
+            if e.errno != errno.EAGAIN:
+                return
+            time.sleep(0.11)
 
 
 def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:

@@ -305,8 +305,9 @@ def test_cac_samples_chains_and_its_critic_picks_among_them():
 
 @pytest.mark.parametrize("fam", ["idql", "cac"])
 def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_differ(family_runs, fam):
-    """The deployed action is the best of ``scored_policy``'s candidates, and a gate that the actions fail
-    (here a tolerance no float arithmetic meets) checks the exported candidates and scores themselves."""
+    """``scored_policy`` binds the critic the deployed graph ranks with (its best candidate is the policy's
+    action), and a gate that the actions fail (here a tolerance float arithmetic rarely meets) checks the
+    exported candidates and scores themselves."""
     import re
 
     from export.artifact import ParityError, export_policy
@@ -322,4 +323,4 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
     with pytest.raises(ParityError, match="candidates max") as err:
         export_policy(straight, "onnx", out=straight / "strict.onnx", tolerance=1e-12, parity_n=64)
     cand = float(re.search(r"candidates max ([0-9.e+-]+)", str(err.value)).group(1))
-    assert 0 < cand <= 1e-5 and not (straight / "strict.onnx").exists()
+    assert cand <= 1e-5 and not (straight / "strict.onnx").exists()
