@@ -105,7 +105,7 @@ def selection_parity(reference: Callable, exported: Callable, scored_reference: 
             flips += 1
             gap = _tie_gap(cand[r], scores[r], out[r], 2 * score_err, tol)
             max_gap = max(max_gap, gap)
-            unexplained += not gap <= 2 * score_err
+            unexplained += not np.isfinite(gap)  # _tie_gap is within 2e or inf
     fraction = flips / (len(out_a) + len(out_a1))
     return {"candidates_max_abs": float(cand_err), "scores_max_abs": float(score_err), "scores_scale": scale,
             "flips": int(flips), "flip_fraction": float(fraction), "max_flip_fraction": MAX_FLIP_FRACTION,

@@ -254,7 +254,7 @@ def _run_export(args) -> int:
           + (f" (tolerance {par['tolerance']:g})" if par["tolerance"] is not None else ""))
     if "selection" in par:
         sel = par["selection"]
-        print(f"{sel['flips']} actions differ at a near-tie of two candidates' scores (largest score gap "
+        print(f"{sel['flips']} actions differ at a near-tie of candidates' scores (largest score gap "
               f"{sel['max_flip_gap']:.3g}, within twice the scores' error {sel['scores_max_abs']:.3g}); candidates "
               f"match to {sel['candidates_max_abs']:.2e}")
     if "quantization" in meta:
