@@ -114,15 +114,17 @@ UNSET_MEANS = {"consistency_horizon": "the run's steps", "data_dir": "$LAC_DATA_
 def _add_train(sub) -> None:
     from lac.config import PRESETS
 
-    p = sub.add_parser("train", help="train a LAC policy offline on an OGBench singletask dataset",
-                       description="Train LAC (Algorithm 1) on an OGBench singletask dataset. Writes a run "
+    p = sub.add_parser("train", help="train a policy offline on an OGBench singletask dataset or your own (--dataset)",
+                       description="Train LAC (Algorithm 1), or a generative family (docs/families.md), offline on an "
+                                   "OGBench singletask dataset or your own (--dataset, docs/own_data.md). Writes a run "
                                    "directory with config, metrics (JSONL/CSV), evaluations, checkpoints and a "
                                    "learning curve. Every Config field is an option.")
-    p.add_argument("--preset", default="lac-s", choices=list(PRESETS), help="lac-s, lac-l (Table 6), td3bc, tiny; the families of "
+    p.add_argument("--preset", default=None, choices=list(PRESETS), help="(default: lac-s) lac-s, lac-l (Table 6), td3bc, tiny; the families of "
                    "docs/families.md: fql, fawac, idql, cac (own critic) and fql+lac, ... (LAC critic)")
     p.add_argument("--run-dir", default=None, help="run directory (default runs/<env>-<preset>-seed<seed>)")
     p.add_argument("--resume", default=None, metavar="RUN_DIR",
-                   help="continue RUN_DIR from its latest checkpoint (its saved config; --steps may extend it)")
+                   help="continue RUN_DIR from its latest checkpoint with its saved config; --steps may extend it, "
+                        "and only evaluation, logging, checkpoint and data-location options may change")
     p.add_argument("--checkpoint", default=None, metavar="FILE",
                    help="with --resume: continue from this checkpoint instead of the latest (later ones are set aside)")
     _config_options(p)
@@ -138,15 +140,36 @@ def config_from_args(args):
                  if f.name != "preset" and getattr(args, f.name, None) is not None}
     if "actor_hidden" in overrides:
         overrides["actor_hidden"] = tuple(overrides["actor_hidden"])
-    return make_config(args.preset, **overrides)
+    return make_config(args.preset or "lac-s", **overrides)
+
+
+def resume_settings_from_args(args) -> dict:
+    """The options `lac train --resume` takes (``RESUME_SETTINGS``); any other option given is an error."""
+    import dataclasses
+
+    from lac.config import RESUME_SETTINGS, Config
+    from lac.errors import UserError
+
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
+             if getattr(args, f.name, None) is not None}
+    fixed = sorted(k for k in given if k not in RESUME_SETTINGS)
+    if fixed:
+        flags = ", ".join("--" + k.replace("_", "-") for k in fixed)
+        raise UserError(f"a resumed run keeps its saved config: {flags} cannot change with --resume (only "
+                        + ", ".join("--" + k.replace("_", "-") for k in RESUME_SETTINGS) + ")")
+    return {k: v for k, v in given.items() if k not in ("steps", "progress")}
 
 
 def _run_train(args) -> int:
     from lac.train import train
 
     if args.resume:
+        if args.run_dir:
+            from lac.errors import UserError
+
+            raise UserError("--run-dir names a new run; with --resume the run is RUN_DIR itself")
         summary = train(run_dir=args.resume, resume=True, steps=args.steps, progress=args.progress,
-                        checkpoint_file=args.checkpoint)
+                        checkpoint_file=args.checkpoint, settings=resume_settings_from_args(args))
     else:
         if args.checkpoint:
             from lac.errors import UserError
@@ -163,15 +186,16 @@ def _run_train(args) -> int:
 
 
 def _add_eval(sub) -> None:
-    p = sub.add_parser("eval", help="evaluate a run's checkpoint or an exported policy in its OGBench env",
+    p = sub.add_parser("eval", help="evaluate a run's checkpoint or an exported policy in its environment",
                        description="Evaluate the latest checkpoint of RUN_DIR (JAX actor), or an exported "
-                                   "policy file with --policy (no JAX needed), on the OGBench singletask env.")
+                                   "policy file with --policy (no JAX needed), in the run's or the policy's environment (or --env).")
     p.add_argument("run_dir", nargs="?", default=None, help="a run directory")
     p.add_argument("--policy", default=None, help="an exported .onnx/.tflite (or a run dir's export)")
     p.add_argument("--env", default=None, help="env id (default: the run's or the policy's)")
     p.add_argument("--checkpoint", default=None, help="a specific checkpoint file")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=50, help="episodes (default 50)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the episodes and of a generative policy's noise (default 0)")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the result as JSON")
 
 
@@ -389,8 +413,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="lac",
-        description="LAC (Light Actor, deep Critic): offline RL on OGBench with a deep categorical critic "
-                    "and a tiny deterministic actor that exports to ONNX.")
+        description="LAC (Light Actor, deep Critic): offline RL on OGBench or your own data with a deep "
+                    "categorical critic and a tiny deterministic actor that exports to ONNX; the generative "
+                    "families it is compared with train, export and run the same way.")
     parser.add_argument("--version", action="version", version=f"lac-rl {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="{" + ",".join(COMMANDS) + "}")
     for add, _ in COMMANDS.values():

@@ -184,7 +184,7 @@ def _resolve(path: Path) -> Path:
 def _check_integrity(engine, meta: dict, source: str, verify: bool) -> str:
     """The artifact's digest state; an artifact of format 2+ without its digest is refused."""
     if not verify:
-        warnings.warn(f"{source}: integrity check skipped (verify=False / --no-verify); a corrupted file "
+        warnings.warn(f"{source}: integrity check skipped (verify=False); a corrupted file "
                       f"would give wrong actions without an error", RuntimeWarning, stacklevel=3)
         return "unverified"
     if engine.integrity == "absent":

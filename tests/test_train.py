@@ -178,3 +178,20 @@ def test_a_checkpoint_from_before_the_actor_families_still_loads(tmp_path):
     assert step == 7 and extra == {"note": "old"}
     for a, b in zip(jax.tree_util.tree_leaves(state.actor_params), jax.tree_util.tree_leaves(restored.actor_params)):
         assert np.array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_cli_resume_takes_bookkeeping_options_and_refuses_learning_ones(tmp_path, tiny_data_dir, capsys):
+    from lac.cli import main
+
+    run_dir = tmp_path / "r"
+    train(tiny_cfg(tiny_data_dir, steps=20, checkpoint_every=10), run_dir=run_dir, log=lambda *_: None)
+    for bad in (["--n-step", "1"], ["--preset", "td3bc"], ["--run-dir", str(tmp_path / "other")]):
+        assert main(["train", "--resume", str(run_dir), "--steps", "40", *bad]) == 2
+        err = capsys.readouterr().err
+        assert "resume" in err and (bad[0] in err or bad[0] == "--preset" and "--preset" in err), err
+    assert json.loads((run_dir / "summary.json").read_text())["steps"] == 20  # refused before any step
+    assert main(["train", "--resume", str(run_dir), "--steps", "40", "--checkpoint-every", "5",
+                 "--keep-checkpoints", "10", "--no-progress"]) == 0
+    cfg = json.loads((run_dir / "config.json").read_text())
+    assert (cfg["steps"], cfg["checkpoint_every"], cfg["keep_checkpoints"]) == (40, 5, 10)
+    assert len(checkpoint.list_checkpoints(run_dir / "checkpoints")) >= 5  # 25, 30, 35, 40 besides the old
