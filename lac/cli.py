@@ -130,14 +130,20 @@ def _add_train(sub) -> None:
     _config_options(p)
 
 
-def config_from_args(args):
-    """The Config that `lac train` options describe: the preset, then every option given."""
+def _given(args) -> dict:
+    """The Config fields given as options (an unset option is None)."""
     import dataclasses
 
-    from lac.config import Config, make_config
+    from lac.config import Config
 
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
-                 if f.name != "preset" and getattr(args, f.name, None) is not None}
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if getattr(args, f.name, None) is not None}
+
+
+def config_from_args(args):
+    """The Config that `lac train` options describe: the preset, then every option given."""
+    from lac.config import make_config
+
+    overrides = {k: v for k, v in _given(args).items() if k != "preset"}
     if "actor_hidden" in overrides:
         overrides["actor_hidden"] = tuple(overrides["actor_hidden"])
     return make_config(args.preset or "lac-s", **overrides)
@@ -145,35 +151,29 @@ def config_from_args(args):
 
 def resume_settings_from_args(args) -> dict:
     """The options `lac train --resume` takes (``RESUME_SETTINGS``); any other option given is an error."""
-    import dataclasses
-
-    from lac.config import RESUME_SETTINGS, Config
+    from lac.config import RESUME_SETTINGS
     from lac.errors import UserError
 
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
-             if getattr(args, f.name, None) is not None}
+    given = _given(args)
     fixed = sorted(k for k in given if k not in RESUME_SETTINGS)
     if fixed:
         flags = ", ".join("--" + k.replace("_", "-") for k in fixed)
         raise UserError(f"a resumed run keeps its saved config: {flags} cannot change with --resume (only "
                         + ", ".join("--" + k.replace("_", "-") for k in RESUME_SETTINGS) + ")")
-    return {k: v for k, v in given.items() if k not in ("steps", "progress")}
+    return given
 
 
 def _run_train(args) -> int:
+    from lac.errors import UserError
     from lac.train import train
 
     if args.resume:
         if args.run_dir:
-            from lac.errors import UserError
-
             raise UserError("--run-dir names a new run; with --resume the run is RUN_DIR itself")
-        summary = train(run_dir=args.resume, resume=True, steps=args.steps, progress=args.progress,
-                        checkpoint_file=args.checkpoint, settings=resume_settings_from_args(args))
+        summary = train(run_dir=args.resume, resume=True, checkpoint_file=args.checkpoint,
+                        settings=resume_settings_from_args(args))
     else:
         if args.checkpoint:
-            from lac.errors import UserError
-
             raise UserError("--checkpoint needs --resume RUN_DIR")
         summary = train(config_from_args(args), run_dir=args.run_dir)
     score, ret = summary["score"], summary.get("return")

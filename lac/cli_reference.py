@@ -1,6 +1,6 @@
 """Write every `lac` command's --help as one Markdown page: ``python -m lac.cli_reference > docs/cli.md``.
 
-tests/test_docs.py checks that docs/cli.md is what this prints, so the page cannot drift from the CLI.
+tests/test_docs.py checks that every command, option and help text of the CLI is on that page, so it cannot drift.
 """
 from __future__ import annotations
 

@@ -188,7 +188,7 @@ def test_cli_resume_takes_bookkeeping_options_and_refuses_learning_ones(tmp_path
     for bad in (["--n-step", "1"], ["--preset", "td3bc"], ["--run-dir", str(tmp_path / "other")]):
         assert main(["train", "--resume", str(run_dir), "--steps", "40", *bad]) == 2
         err = capsys.readouterr().err
-        assert "resume" in err and (bad[0] in err or bad[0] == "--preset" and "--preset" in err), err
+        assert "resume" in err and bad[0] in err, err
     assert json.loads((run_dir / "summary.json").read_text())["steps"] == 20  # refused before any step
     assert main(["train", "--resume", str(run_dir), "--steps", "40", "--checkpoint-every", "5",
                  "--keep-checkpoints", "10", "--no-progress"]) == 0
