@@ -176,6 +176,7 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
 
     try:
         if engine == "local":
+            _generate_data(cells, state, view, log)
             _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, poll)
         else:
             _ray(cells, sweep_dir, state, attempts, finish, view, cpus_per_run or 1, gpus_per_run, address, poll)
@@ -191,8 +192,38 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
     return result
 
 
+def _cores() -> list[int]:
+    return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+
+
+def _generate_data(cells, state, view, log) -> None:
+    """Generate each missing dataset that queued runs would generate, once, on all the sweep's cores, before
+    they start: otherwise the first run generates it on its own share while the others wait for it."""
+    from lac.data.generate import generate
+    from lac.data.names import dataset_files, parse
+
+    wanted = {}
+    for c in cells:
+        cfg = c.config
+        if state[c.name] != "queued" or not cfg.get("generate_data") or cfg.get("dataset") is not None:
+            continue
+        try:
+            name = parse(cfg["env"])
+        except UserError:
+            continue  # the run reports it
+        if name.generatable and not all(p.exists() for p in dataset_files(name, cfg.get("data_dir"))):
+            wanted.setdefault((name.base, cfg.get("data_dir")), name)
+    workers = len(_cores())
+    for (base, data_dir), name in wanted.items():
+        view.write(f"generating {base} for the sweep's runs first ({workers} workers)", log)
+        try:
+            generate(name, data_dir, workers=workers, progress=view.bar is not None)
+        except UserError as e:  # the runs that need it fail with this error, the others go on
+            view.write(f"could not generate {base}: {e}", log)
+
+
 def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, poll) -> None:
-    cores = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
+    cores = _cores()
     if cpus_per_run is None:
         cpus_per_run = max(1, len(cores) // jobs) if jobs else 1
     jobs = jobs or max(1, len(cores) // cpus_per_run)

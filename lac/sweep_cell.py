@@ -7,18 +7,17 @@ run at once), refuses a run of another configuration, and trains, resumes or ski
 
 from __future__ import annotations
 
-import ctypes
 import dataclasses
 import errno
 import fcntl
 import json
 import os
-import signal
 import sys
 import time
 from pathlib import Path
 
 from lac.errors import UserError
+from lac.procs import die_with_parent
 from lac.sweep_spec import Cell
 
 BUSY_EXIT = 75  # the run directory is being trained by another process
@@ -194,22 +193,6 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     else:
         train(cfg, run_dir=run_dir)
     return 0
-
-
-def die_with_parent(parent: int) -> None:
-    """Get SIGKILL when the process that started this run dies (Linux): the local engine's driver or
-    the Ray worker whose task was cancelled, so no orphan trains on.
-
-    Set by the child itself (no ``preexec_fn`` in a threaded driver); if the driver died before this
-    line, the parent is no longer ``parent`` and the run stops at once.
-    """
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        return
-    if os.getppid() != parent:
-        os._exit(1)
 
 
 def cell_command(sweep_dir, name: str, cpus: list[int] | None = None, parent: int | None = None) -> list[str]:

@@ -4,6 +4,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -62,6 +63,80 @@ def test_generation_resumes_after_kill_9(tmp_path, tiny_data_dir):
     np.testing.assert_array_equal(ref["observations"], got["observations"])
     assert not list(tmp_path.glob(".*shards*"))  # shards cleaned up after assembly
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_second_generator_waits_for_the_first_and_does_not_generate_again(tmp_path, tiny_data_dir, capfd):
+    """Two processes asked for one dataset (two runs of a sweep): the second waits on the first's lock, then
+    takes the files the first wrote, generating nothing itself."""
+    import fcntl
+    import threading
+
+    base = parse(TINY_DATASET).base
+    lock = open(tmp_path / f".{base}.generate.lock", "w")
+    fcntl.flock(lock, fcntl.LOCK_EX)  # the first generator, busy
+    got = {}
+    waiter = threading.Thread(target=lambda: got.setdefault(
+        "paths", generate(TINY_DATASET, tmp_path, **{**TINY, "workers": 1}, progress=False)))
+    waiter.start()
+    deadline = time.time() + 30
+    while "waiting for another process" not in capfd.readouterr().err and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.5)
+    assert waiter.is_alive() and not list(tmp_path.glob(".*shards*"))  # it waits, and generates nothing
+    copies = _copy_dataset(tiny_data_dir, tmp_path)  # what the first generator wrote
+    before = [p.read_bytes() for p in copies]
+    fcntl.flock(lock, fcntl.LOCK_UN)
+    waiter.join(timeout=60)
+    assert not waiter.is_alive()
+    assert tuple(got["paths"]) == tuple(copies)
+    assert [p.read_bytes() for p in copies] == before and not list(tmp_path.glob(".*shards*"))
+    lock.close()
+
+
+def _children(pid: int) -> list[int]:
+    kids = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            kids.append(int(stat.parent.name))
+    return kids
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signals are Linux's")
+def test_generation_workers_die_with_the_generator(tmp_path):
+    """A generator killed with SIGKILL (a sweep's run stopped by its driver) leaves no worker generating on."""
+    code = (f"from lac.data.generate import generate; generate({TINY_DATASET!r}, {str(tmp_path)!r}, "
+            f"episodes=20, val_episodes=1, episode_steps=3000, workers=2, seed=0, progress=False)")
+    proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
+    try:
+        deadline = time.time() + 120
+        workers = []
+        while time.time() < deadline and len(workers) < 2 and proc.poll() is None:
+            workers = _children(proc.pid)
+            time.sleep(0.05)
+        assert len(workers) >= 2, "the generator's workers did not start"
+        time.sleep(1.0)  # the workers are inside their first episodes
+        os.kill(proc.pid, signal.SIGKILL)  # the generator alone, not its process group
+        proc.wait()
+        deadline = time.time() + 5
+        while time.time() < deadline and any(_alive(w) for w in workers):
+            time.sleep(0.05)
+        assert not any(_alive(w) for w in workers)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 def test_unknown_dataset_name():

@@ -384,3 +384,35 @@ def test_a_process_sharing_its_session_leaves_the_session_autogroup_alone(tmp_pa
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, start_new_session=True,
                          check=True).stdout.split()
     assert out[0] == "True" and out[1] in ("0", "none"), out  # the leader's group keeps nice 0
+
+
+def test_a_missing_dataset_is_generated_once_on_all_the_sweeps_cores_before_its_runs(tmp_path, monkeypatch):
+    """Queued runs that would each generate the same dataset get it from the driver, once, with every core;
+    runs that are done, do not generate, or train on their own data ask for nothing."""
+    import lac.data.generate
+    from lac.sweep import _generate_data
+
+    calls = []
+    monkeypatch.setattr(lac.data.generate, "generate", lambda name, data_dir, **kw: calls.append((name.base, data_dir, kw)))
+    spec = {"envs": [ENV, "puzzle-3x3-play-singletask-task2-v0", "cube-single-play-singletask-task1-v0"],
+            "presets": ["tiny"], "seeds": [0, 1], "set": {"generate_data": True, "data_dir": str(tmp_path)}}
+    cells = expand(spec)
+    state = {c.name: "queued" for c in cells}
+    for c in cells:
+        if c.config["env"].startswith("cube"):
+            state[c.name] = "done"
+
+    class View:
+        bar = None
+
+        def write(self, msg, log):
+            log(msg)
+
+    lines = []
+    _generate_data(cells, state, View(), lines.append)
+    assert calls == [("puzzle-3x3-play-v0", str(tmp_path), {"workers": len(os.sched_getaffinity(0)), "progress": False})]
+    assert "generating puzzle-3x3-play-v0" in lines[0]
+    calls.clear()
+    no_gen = expand({**spec, "set": {"data_dir": str(tmp_path)}})
+    _generate_data(no_gen, {c.name: "queued" for c in no_gen}, View(), lines.append)
+    assert calls == []

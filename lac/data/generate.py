@@ -14,6 +14,7 @@ on interruptions.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -30,6 +31,7 @@ import multiprocessing as mp
 import numpy as np
 
 from lac.errors import UserError
+from lac.procs import die_with_parent
 
 from lac.atomic import atomic_savez, atomic_write_text
 from lac.data.names import DatasetName, dataset_files, parse
@@ -232,7 +234,25 @@ def generate(
 
     if train_path.exists() and val_path.exists() and not overwrite:
         return train_path, val_path
+    # One process generates a dataset at a time (two runs of a sweep, or two shells, would each generate
+    # every episode, and the first to finish would delete the shards under the other): the others wait,
+    # then find the files.
+    with open(out_dir / f".{name.base}.generate.lock", "w") as lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"waiting for another process that is generating {name.base} in {out_dir}", file=sys.stderr,
+                  flush=True)
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if train_path.exists() and val_path.exists():
+                return train_path, val_path
+        return _generate_locked(name, recipe, seed, workers, progress, train_path, val_path)
 
+
+def _generate_locked(name: DatasetName, recipe: Recipe, seed: int, workers: int, progress: bool,
+                     train_path: Path, val_path: Path) -> tuple[Path, Path]:
+    out_dir = train_path.parent
+    train_eps, val_eps = recipe.train_episodes, recipe.val_episodes
     # Shards live in a directory keyed by the recipe, so a changed recipe never mixes with old shards.
     recipe_key = hashlib.sha256(json.dumps([asdict(recipe), seed, RECIPE_VERSION]).encode()).hexdigest()[:12]
     shard_dir = out_dir / f".{name.base}.shards-{recipe_key}"
@@ -252,7 +272,8 @@ def generate(
         # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX
         # (multithreaded) has been imported, spawn is the safe choice.
         ctx = mp.get_context("spawn" if "jax" in sys.modules else "fork")
-        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as pool:
+        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
             futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
             try:
                 for fut in as_completed(futures):
