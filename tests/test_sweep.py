@@ -372,7 +372,8 @@ def test_a_run_started_under_nice_keeps_its_niceness_in_its_own_session():
             "print(os.nice(0), open(p).read().split()[-1] if os.path.exists(p) else 'none')")
     out = subprocess.run(["nice", "-n", "7", sys.executable, "-c", code], capture_output=True, text=True,
                          start_new_session=True, check=True).stdout.split()
-    assert out[0] == "7" and out[1] in ("7", "none"), out  # "none": no autogroups, the nice value alone counts
+    want = str(min(19, os.nice(0) + 7))  # `nice -n 7` adds to the niceness the tests run at
+    assert out[0] == want and out[1] in (want, "none"), out  # "none": no autogroups, the nice value alone counts
 
 
 def test_a_process_sharing_its_session_leaves_the_session_autogroup_alone(tmp_path):
