@@ -9,7 +9,8 @@ Robustness: every episode is written to its own shard file through a temporary n
 ``os.replace``; a rerun skips the shards that exist (resume), and the final ``.npz`` files are
 assembled the same way, so no half-written file is ever taken as a dataset. Each episode is seeded
 from ``(seed, episode index, attempt)``, so the result does not depend on the number of workers or
-on interruptions.
+on interruptions. One process generates a dataset at a time (a lock file beside it): another that asks
+for it meanwhile waits, then uses the files; the workers die with the process that started them.
 """
 
 from __future__ import annotations
