@@ -331,7 +331,8 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
         "action_space": act_space,
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
-        "input_check_output": CHECK_NAME if (fmt == "onnx" or not quantize) else None,
+        # a quantized graph's check reads the quantized input (NaN becomes a number): int8 is checked in Python
+        "input_check_output": None if quantize else CHECK_NAME,
         "precision": quantize or "float32",
         "parity": parity,
         "conversion_seconds": round(convert_s, 2),

@@ -240,16 +240,19 @@ def _run_eval(args) -> int:
 
 
 def _add_export(sub) -> None:
-    p = sub.add_parser("export", help="export a run's actor to ONNX or TFLite, gated by a parity check",
+    p = sub.add_parser("export", help="export a run's actor to ONNX, TFLite or C, gated by a parity check",
                        description="Export the actor of RUN_DIR's latest checkpoint to a self-describing ONNX "
-                                   "(jax2onnx) or TFLite (jax2tf) file. The JAX actor and the exported model are "
+                                   "(jax2onnx) or TFLite (jax2tf) file, or to a dependency-free C99 source and "
+                                   "header generated from the ONNX graph (--format c; RUN_DIR may then also be an "
+                                   "exported policy.onnx). The JAX actor and the exported model are "
                                    "compared on 1,000 observations at batch 1 and 64; past the tolerance (1e-5 "
-                                   "ONNX, 1e-4 TFLite) nothing is written. With --quantize int8 the int8 model "
+                                   "ONNX and C, 1e-4 TFLite) nothing is written. With --quantize int8 the int8 model "
                                    "is written only if its success over --gate-episodes stays within "
                                    "--max-success-drop of the float model's on the same episodes.")
-    p.add_argument("run_dir")
-    p.add_argument("--format", default="onnx", choices=["onnx", "tflite"])
-    p.add_argument("--out", default=None, help="output file (default RUN_DIR/policy.<format>)")
+    p.add_argument("run_dir", help="a run directory (or, for --format c, a policy .onnx)")
+    p.add_argument("--format", default="onnx", choices=["onnx", "tflite", "c"])
+    p.add_argument("--out", default=None, help="output file (default RUN_DIR/policy.<format>; for c the .c file, "
+                                               "its .h beside it)")
     p.add_argument("--opset", type=int, default=20, help="ONNX opset (default 20: one Gelu node per layer)")
     p.add_argument("--checkpoint", default=None, help="a specific checkpoint file (default: the latest)")
     p.add_argument("--quantize", default=None, choices=["int8"],
@@ -264,6 +267,8 @@ def _add_export(sub) -> None:
 def _run_export(args) -> int:
     from export.artifact import export_policy
 
+    if args.format == "c":
+        return _run_export_c(args)
     path, meta = export_policy(args.run_dir, args.format, args.out, opset=args.opset,
                                checkpoint_file=args.checkpoint, quantize=args.quantize,
                                max_success_drop=args.max_success_drop / 100.0, gate_episodes=args.gate_episodes,
@@ -286,6 +291,30 @@ def _run_export(args) -> int:
         print(f"success gate over {g['episodes']} episodes (seed {g['seed']}): int8 {100 * g['int8_success']:.1f}% "
               f"vs float {100 * g['float_success']:.1f}% (drop {100 * g['success_drop']:.1f} points, allowed "
               f"{100 * g['max_success_drop']:g}); mean return {g['int8_return_mean']:.1f} vs {g['float_return_mean']:.1f}")
+    return 0
+
+
+def _run_export_c(args) -> int:
+    from export.c_export import export_c
+
+    path, meta = export_c(args.run_dir, args.out, quantize=args.quantize, checkpoint_file=args.checkpoint,
+                          opset=args.opset, max_success_drop=args.max_success_drop / 100.0,
+                          gate_episodes=args.gate_episodes, gate_seed=args.gate_seed, progress=True)
+    c, par = meta["c"], meta["parity"]
+    header = Path(meta["c_files"]["header"])
+    print(f"wrote {path} ({path.stat().st_size / 1024:.1f} KiB) and {header} ({meta['precision']} weights; "
+          f"{c['parameters']} parameters, {c['multiply_adds']} multiply-adds per action; step "
+          f"{meta['training_step']}, {meta['env_id']})")
+    what = "parity" if par["tolerance"] is not None else "int8 action error"
+    print(f"{what} vs {par['reference']} on {par['source']}: batch 64 max {par['batch_64']['max_abs']:.2e} "
+          f"mean {par['batch_64']['mean_abs']:.2e}; batch 1 max {par['batch_1']['max_abs']:.2e}"
+          + (f" (tolerance {par['tolerance']:g})" if par["tolerance"] is not None else ""))
+    if "quantization" in par:
+        g = par["quantization"]["gate"]
+        print(f"success gate over {g['episodes']} episodes (seed {g['seed']}): int8 {100 * g['int8_success']:.1f}% "
+              f"vs float {100 * g['float_success']:.1f}% (drop {100 * g['success_drop']:.1f} points, allowed "
+              f"{100 * g['max_success_drop']:g})")
+    print(f"load it with lac.load({str(path)!r}) (compiled on first load), or compile both files into firmware")
     return 0
 
 

@@ -12,6 +12,9 @@ A spec (TOML) names environments x presets x overrides x seeds::
     eval_every = 10000
     [grid]                           # Config fields crossed with everything else
     n_step = [1, 4]
+    [[variants]]                     # a list of configurations (a table each), crossed with the rest;
+    [[variants]]                     # an empty table is the preset as it is
+    critic_loss = "mse"
 
 The sweep directory holds ``spec.toml`` (the spec as given), ``sweep.json`` (every cell's resolved
 config), ``runs/<cell>/`` (ordinary run directories, the layout of ``lac train``), ``logs/<cell>.log``

@@ -1,4 +1,4 @@
-"""Sweep specs (TOML): environments x presets x [grid] overrides x seeds -> cells with resolved configs.
+"""Sweep specs (TOML): environments x presets x [grid] overrides x [[variants]] x seeds -> cells with resolved configs.
 
 Every error a spec can have is raised here, before any run starts. See :mod:`lac.sweep` for the format.
 """
@@ -14,7 +14,7 @@ from pathlib import Path
 
 from lac.errors import UserError
 
-SPEC_KEYS = {"name", "envs", "presets", "seeds", "set", "grid", "retries"}
+SPEC_KEYS = {"name", "envs", "presets", "seeds", "set", "grid", "variants", "retries"}
 RESERVED = {"env": "envs", "preset": "presets", "seed": "seeds"}
 
 
@@ -77,8 +77,13 @@ def expand(spec: dict) -> list[Cell]:
     fixed, grid = spec.get("set", {}), spec.get("grid", {})
     if not isinstance(fixed, dict) or not isinstance(grid, dict):
         raise SweepSpecError("[set] and [grid] must be tables of Config fields")
+    # [[variants]]: a list of override tables, each one configuration (a cross product cannot leave a corner
+    # out, e.g. Table 3's three ablations without the full configuration); an empty table is the preset as is
+    variants = spec.get("variants", [{}])
+    if not isinstance(variants, list) or not variants or not all(isinstance(v, dict) for v in variants):
+        raise SweepSpecError("[[variants]] must be a non-empty list of tables of Config fields")
     fields = {f.name for f in dataclasses.fields(Config)}
-    for table, keys in (("set", fixed), ("grid", grid)):
+    for table, keys in (("set", fixed), ("grid", grid), *(("variants", v) for v in variants)):
         for k in keys:
             if k in RESERVED:
                 raise SweepSpecError(f"[{table}] {k}: name it in the spec's {RESERVED[k]!r} list instead")
@@ -87,6 +92,9 @@ def expand(spec: dict) -> list[Cell]:
     for k, values in grid.items():
         if not isinstance(values, list) or not values:
             raise SweepSpecError(f"[grid] {k} must be a non-empty list of values, got {values!r}")
+    for v in variants:
+        if set(v) & set(grid):
+            raise SweepSpecError(f"[[variants]] {v}: {sorted(set(v) & set(grid))} also in [grid]; name each field once")
     retries = spec.get("retries", 1)
     if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
         raise SweepSpecError(f"retries must be an integer >= 0, got {retries!r}")
@@ -103,8 +111,8 @@ def expand(spec: dict) -> list[Cell]:
         raise SweepSpecError(f"the cross product is empty (envs {envs}, presets {presets}, seeds {seeds}, "
                              f"grid {grid})")
     cells, seen = [], {}
-    for env, preset, combo, seed in itertools.product(envs, presets, combos, seeds):
-        over = dict(zip(grid, combo))
+    for env, preset, combo, variant, seed in itertools.product(envs, presets, combos, variants, seeds):
+        over = {**dict(zip(grid, combo)), **variant}
         values = {**fixed, **over, "env": env, "seed": seed, "progress": False}
         if "actor_hidden" in values:
             values["actor_hidden"] = tuple(values["actor_hidden"])

@@ -33,7 +33,8 @@ NOISE_NAME = "noise"  # second input of a stochastic family's graph: standard-no
 class _PerThread:
     """Batch-1 call paths kept per thread (a binding or an interpreter is never shared between threads).
 
-    ``act1(obs)`` returns the action for one float32 observation of the model's shape (any strides),
+    ``act1(obs)`` returns the action for one float32 or float64 observation of the model's shape (any strides;
+    float64 is converted by the copy into the bound row),
     or None when the observation is not finite (unless ``allow_nonfinite``): the caller then takes
     the slow path, which raises the descriptive error. A fresh array is returned each call.
     """
@@ -78,11 +79,11 @@ class _PerThread:
                 copyto(x0, obs)
                 invoke()
                 return y0.copy() if c0[0] == 0.0 else None
-        else:
+        else:  # checked after the copy, on the float32 row the engine reads (a float64 beyond float32 is inf)
             def act1(obs):
-                if not isfinite(obs.dot(obs)) and not np.isfinite(obs).all():
-                    return None
                 copyto(x0, obs)
+                if not isfinite(x0.dot(x0)) and not np.isfinite(x0).all():
+                    return None
                 invoke()
                 return y0.copy()
         return act1
@@ -125,6 +126,10 @@ class OnnxBackend(_PerThread):
         self.noise_shape = tuple(int(d) for d in noise[0].shape[1:]) if noise else ()
         self.output_name = outputs[0].name
         self.check_name = next((o.name for o in outputs[1:] if o.name == CHECK_NAME), None)
+        if self.metadata is not None and self.metadata.get("precision", "float32") != "float32":
+            # A quantized graph reads its input through QuantizeLinear, which maps NaN and inf to numbers: its
+            # input_check output is not the input's (int8 artifacts exported before this fix carry one).
+            self.check_name = None
         self._outputs = [self.output_name]
         self._run_options = ort.RunOptions()
         self._init_threads()

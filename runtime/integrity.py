@@ -145,3 +145,25 @@ def json_digest_ok(record: dict, key: str = "description_sha256") -> bool | None
         return None
     body = {k: v for k, v in record.items() if k != key}
     return record[key] == sha256_bytes(json.dumps(body, sort_keys=True).encode())
+
+
+# ---- C sources (the native artifact) -------------------------------------------------------------
+
+C_SEAL_PREFIX = b"/* lac_sha256: "
+
+
+def seal_c(source: str) -> str:
+    """``source`` followed by a last line ``/* lac_sha256: <hex> */``: the digest of every byte before it."""
+    return f"{source}{C_SEAL_PREFIX.decode()}{sha256_bytes(source.encode())} */\n"
+
+
+def c_digest_state(data: bytes) -> str:
+    """``"ok"``, ``"absent"`` (no seal on the last line), or raise IntegrityError on a mismatch."""
+    cut = data.rfind(C_SEAL_PREFIX)
+    if cut < 0 or not data.endswith(b" */\n"):
+        return "absent"
+    recorded = data[cut + len(C_SEAL_PREFIX):-4].decode("ascii", "replace")
+    actual = sha256_bytes(data[:cut])
+    if recorded != actual:
+        raise IntegrityError(f"sha256 {actual[:12]}... of the source does not match the recorded {recorded[:12]}...")
+    return "ok"

@@ -9,9 +9,13 @@ from pathlib import Path
 import numpy as np
 
 from runtime.backends import BACKENDS, BackendError, LiteRTBackend, OnnxBackend
+from runtime.native import NativeBackend
 
 SUPPORTED_FORMAT_VERSIONS = (1, 2)  # 1: before digests (read with a warning)
 _F32 = np.dtype(np.float32)
+_F64 = np.dtype(np.float64)
+ENGINES = {**BACKENDS, "native": NativeBackend}
+SUFFIX = {".onnx": "onnxruntime", ".tflite": "litert", ".c": "native", ".so": "native"}
 
 
 class LoadError(ValueError):
@@ -122,8 +126,9 @@ class Policy:
             return self._act_noise(obs)
         # Fast path: one float32 observation of the right shape, on this thread's bound buffers; the
         # finiteness check is the graph's own (or the backend's), and None sends a bad one below.
-        if type(obs) is np.ndarray and obs.dtype is _F32 and obs.shape == self._obs_shape:
-            a = self._act1(obs)
+        if type(obs) is np.ndarray and obs.shape == self._obs_shape and (
+                obs.dtype is _F32 or (obs.dtype == _F64 and not self.allow_nonfinite)):
+            a = self._act1(obs)  # float64 (MuJoCo's) is converted by the copy into the bound float32 row
             if a is not None:
                 return a
         x, single = self._prepare(obs)  # converted and checked (raises on bad input)
@@ -171,10 +176,10 @@ def _check_metadata(meta: dict | None, source: str) -> dict:
 
 def _resolve(path: Path) -> Path:
     if path.is_dir():
-        for name in ("policy.onnx", "policy.tflite"):
+        for name in ("policy.onnx", "policy.tflite", "policy.c"):
             if (path / name).exists():
                 return path / name
-        raise LoadError(f"{path} holds no exported policy (policy.onnx or policy.tflite); "
+        raise LoadError(f"{path} holds no exported policy (policy.onnx, policy.tflite or policy.c); "
                         f"run: lac export {path} --format onnx")
     if not path.exists():
         raise LoadError(f"{path} does not exist")
@@ -201,23 +206,27 @@ def load(path, backend: str = "auto", threads: int = 1, allow_nonfinite: bool = 
          verify: bool = True, seed: int | None = None) -> Policy:
     """Load an exported LAC policy.
 
-    ``path``: a ``.onnx`` file, a ``.tflite`` file (with its ``.json`` description beside it), or a
-    run directory holding ``policy.onnx`` / ``policy.tflite``. ``backend``: ``auto`` (by file type),
-    ``onnxruntime`` or ``litert``. ``threads``: intra-op threads of the engine. ``verify``: check the
+    ``path``: a ``.onnx`` file, a ``.tflite`` file (with its ``.json`` description beside it), a C actor
+    ``.c`` (with its ``.h``; compiled into a cache on first load, see :mod:`runtime.native`) or a library built
+    from one (``.so`` with its ``.json``), or a run directory holding ``policy.onnx`` / ``policy.tflite`` /
+    ``policy.c``. ``backend``: ``auto`` (by file type), ``onnxruntime``, ``litert`` or ``native``. ``threads``: intra-op threads of the engine. ``verify``: check the
     artifact's sha256 digest before serving it (a mismatch raises LoadError); ``False`` skips the
     check with a warning. ``seed``: the noise generator of a generative family's artifact.
     """
     path = _resolve(Path(path))
+    if backend not in ENGINES and backend != "auto":
+        raise ValueError(f"unknown backend {backend!r}; choose auto, {', '.join(ENGINES)}")
+    wants = SUFFIX.get(path.suffix, "onnxruntime")
     if backend == "auto":
-        backend = "litert" if path.suffix == ".tflite" else "onnxruntime"
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose auto, {', '.join(BACKENDS)}")
+        backend = wants
     if backend == "litert" and path.suffix != ".tflite":
         raise LoadError(f"backend litert needs a .tflite file, got {path}")
-    if backend == "onnxruntime" and path.suffix == ".tflite":
+    if backend == "onnxruntime" and wants != "onnxruntime":
         raise LoadError(f"backend onnxruntime needs a .onnx file, got {path}")
+    if backend == "native" and wants != "native":
+        raise LoadError(f"backend native needs a C actor (.c, or a built .so with its .json), got {path}")
     try:
-        engine = (LiteRTBackend if backend == "litert" else OnnxBackend).from_path(path, threads, verify=verify)
+        engine = ENGINES[backend].from_path(path, threads, verify=verify)
     except BackendError as e:
         raise LoadError(str(e)) from None
     meta = _check_metadata(engine.metadata, str(path))

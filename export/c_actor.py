@@ -1,0 +1,544 @@
+"""ONNX actor graph -> a dependency-free C99 source and header (``lac export --format c``).
+
+The generator reads the ONNX artifact's graph, not the JAX parameters, so every deterministic artifact
+converts (own-data ones, with their action-space affine map, included) and the ONNX file stays the one
+interchange format. It knows the operators the deterministic family's export emits (Gemm, MatMul,
+Gelu with the tanh approximation, Tanh, Relu, Clip, elementwise Add/Sub/Mul/Div against constants,
+Identity) plus Concat of rows for graphs of a second input; any other operator is refused by name.
+The input-check branch of the graph (``sum(obs - obs)``) is replaced by an exact bit test of each
+observation entry, so the C function refuses NaN and inf whatever the compiler's floating-point flags.
+
+The emitted C:
+
+- ``int lac_act(const float *obs, float *action)``: one observation; returns 0, or 1 (and NaN actions)
+  for an observation with a NaN or inf entry. ``int lac_act_batch(const float *obs, float *action,
+  long n)``: ``n`` rows, returns how many were refused. ``const char *lac_description(void)``: the
+  artifact's description (JSON).
+- weights as ``static const`` arrays, packed per dense layer in blocks of output channels
+  (``[block][input][outputs in block]``) so that the inner loop is a contiguous multiply-add over the
+  block, which compilers vectorise without reassociation; stack buffers only; no heap, no global
+  mutable state, no library call (tanh is the project's own rational approximation, below).
+- int8 (``precision="int8"``): per-output-channel symmetric int8 weights (scale max|w|/127 per
+  channel), float activations; no activation calibration is needed, since activations stay float.
+
+The source ends with a ``lac_sha256`` comment over every byte before it; the description records the
+header's digest, so a loader verifies both files.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+
+import numpy as np
+
+from lac.errors import UserError
+from runtime.integrity import seal_c
+
+GENERATOR_VERSION = "1"
+DEFAULT_BLOCK = 64  # output channels per packed block (measured in benchmarks/native_latency.py)
+
+# tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (beyond: +-1, where float tanh is 1 within 3e-8). The
+# coefficients were fitted here by weighted linear least squares on Chebyshev nodes (float64); in
+# float32 arithmetic the result is within TANH_MAX_ABS_ERROR of tanh (tests/test_c_actor.py measures it).
+TANH_CLAMP = 9.0
+TANH_P = (0.9999999378269278, 0.13376662243404155, 0.0034905583544488647, 2.0531979073100057e-05, 1.3257990342284992e-08)
+TANH_Q = (1.0, 0.4670996733188177, 0.025857460617486675, 0.00032776577063287185, 7.734862588137117e-07)
+TANH_MAX_ABS_ERROR = 5e-7
+GELU_K = 0.7978845608028654  # sqrt(2 / pi)
+
+
+class CExportError(UserError):
+    """A graph the C generator cannot convert (the message names the operator or the reason)."""
+
+
+SUPPORTED_OPS = ("Gemm", "MatMul", "Gelu", "Tanh", "Relu", "Clip", "Add", "Sub", "Mul", "Div", "Identity",
+                 "Concat")
+
+
+# ---- the graph, read -------------------------------------------------------------------------
+
+@dataclasses.dataclass
+class _Op:
+    kind: str  # dense | gelu | tanh | relu | clip | binary | copy | concat
+    out: str
+    ins: list
+    weight: np.ndarray | None = None  # dense: [n_in, n_out]
+    bias: np.ndarray | None = None
+    const: np.ndarray | None = None  # binary: the constant operand (scalar or [n])
+    op: str = ""  # binary: + - * /; with const_first for c - x and c / x
+    const_first: bool = False
+    lo: float = -np.inf
+    hi: float = np.inf
+
+
+def _attr(node, name, default=None):
+    import onnx
+
+    for a in node.attribute:
+        if a.name == name:
+            v = onnx.helper.get_attribute_value(a)
+            return v.decode() if isinstance(v, bytes) else v
+    return default
+
+
+def read_graph(model: bytes) -> dict:
+    """The actor graph as a list of row operations: inputs and their widths, ops, the action output."""
+    import onnx
+    from onnx import numpy_helper
+
+    proto = onnx.load_from_string(model)
+    g = proto.graph
+    consts = {t.name: numpy_helper.to_array(t) for t in g.initializer}
+    for n in g.node:
+        if n.op_type == "Constant":
+            consts[n.output[0]] = numpy_helper.to_array(_attr(n, "value"))
+    width, ops = {}, []
+    for i in g.input:
+        if i.name in consts:
+            continue
+        dims = [d.dim_value if d.HasField("dim_value") else None for d in i.type.tensor_type.shape.dim]
+        if len(dims) != 2 or dims[1] is None:
+            raise CExportError(f"input {i.name!r} has shape {dims}; the C generator takes (batch, features) inputs")
+        width[i.name] = int(dims[1])
+    inputs = list(width)
+    check = {o.name for o in g.output if o.name == "input_check"}
+    # The input-check branch (Sub(obs, obs) -> ReduceSum) is dropped: the C function tests bits instead.
+    skip = set()
+    for n in g.node:
+        if n.op_type == "Sub" and len(set(n.input)) == 1 and n.input[0] in inputs:
+            skip.add(n.output[0])
+    for n in g.node:
+        if n.op_type == "Constant":
+            continue
+        if n.op_type == "ReduceSum" and n.input[0] in skip and n.output[0] in check:
+            continue
+        if n.op_type == "Sub" and n.output[0] in skip:
+            continue
+        ops.append(_convert_node(n, consts, width))
+    outputs = [o.name for o in g.output if o.name not in check]
+    if len(outputs) != 1:
+        raise CExportError(f"the graph has outputs {outputs}; the C generator writes one action output")
+    if outputs[0] not in width:
+        raise CExportError(f"the action output {outputs[0]!r} is not computed by the graph's row operations")
+    return {"inputs": inputs, "width": width, "ops": ops, "output": outputs[0]}
+
+
+def _row_const(c: np.ndarray, n: int, what: str) -> np.ndarray:
+    c = np.asarray(c, np.float32)
+    if c.size == 1:
+        return c.reshape(())
+    if c.shape[-1] == n and c.size == n:
+        return c.reshape(n)
+    raise CExportError(f"{what}: a constant of shape {list(c.shape)} does not broadcast over rows of {n}")
+
+
+def _convert_node(n, consts: dict, width: dict) -> _Op:
+    t, ins, out = n.op_type, list(n.input), n.output[0]
+    if t not in SUPPORTED_OPS:
+        raise CExportError(f"operator {t} (node {n.name or out!r}) is not one the C generator knows; it converts "
+                           f"{', '.join(SUPPORTED_OPS)}: the deterministic family's graphs")
+
+    def row(name):
+        if name not in width:
+            raise CExportError(f"{t} node {n.name or out!r} reads {name!r}, which is neither a graph input nor an "
+                               f"earlier row operation's output")
+        return width[name]
+
+    if t in ("Gemm", "MatMul"):
+        x = ins[0]
+        n_in = row(x)
+        if ins[1] not in consts:
+            raise CExportError(f"{t} node {n.name or out!r}: its weight {ins[1]!r} is not a constant")
+        w = np.asarray(consts[ins[1]], np.float32)
+        if t == "Gemm":
+            if _attr(n, "transA", 0):
+                raise CExportError(f"Gemm node {n.name or out!r} with transA=1 is not supported")
+            if _attr(n, "transB", 0):
+                w = w.T
+            alpha, beta = float(_attr(n, "alpha", 1.0)), float(_attr(n, "beta", 1.0))
+            w = w * np.float32(alpha) if alpha != 1.0 else w
+            b = np.asarray(consts[ins[2]], np.float32) * np.float32(beta) if len(ins) > 2 and ins[2] else None
+        else:
+            b = None
+        if w.ndim != 2 or w.shape[0] != n_in:
+            raise CExportError(f"{t} node {n.name or out!r}: weight {list(w.shape)} does not take rows of {n_in}")
+        n_out = w.shape[1]
+        bias = np.zeros(n_out, np.float32) if b is None else _row_const(b, n_out, f"{t} bias").reshape(-1)
+        if bias.shape != (n_out,):
+            bias = np.full(n_out, bias, np.float32)
+        width[out] = n_out
+        return _Op("dense", out, [x], weight=w, bias=bias)
+    if t == "Gelu":
+        if _attr(n, "approximate", "none") != "tanh":
+            raise CExportError(f"Gelu node {n.name or out!r} with approximate={_attr(n, 'approximate', 'none')!r}: "
+                               f"the C generator converts the tanh approximation (flax's default) only")
+        width[out] = row(ins[0])
+        return _Op("gelu", out, [ins[0]])
+    if t in ("Tanh", "Relu", "Identity"):
+        width[out] = row(ins[0])
+        return _Op({"Tanh": "tanh", "Relu": "relu", "Identity": "copy"}[t], out, [ins[0]])
+    if t == "Clip":
+        lo = float(consts[ins[1]]) if len(ins) > 1 and ins[1] else -np.inf
+        hi = float(consts[ins[2]]) if len(ins) > 2 and ins[2] else np.inf
+        width[out] = row(ins[0])
+        return _Op("clip", out, [ins[0]], lo=lo, hi=hi)
+    if t == "Concat":
+        if _attr(n, "axis") not in (1, -1):
+            raise CExportError(f"Concat node {n.name or out!r} on axis {_attr(n, 'axis')}: rows only (axis 1)")
+        width[out] = sum(row(i) for i in ins)
+        return _Op("concat", out, ins)
+    # binary elementwise: one row operand, one constant
+    a, b = ins
+    if a in width and b in consts:
+        x, c, first = a, consts[b], False
+    elif b in width and a in consts:
+        x, c, first = b, consts[a], True
+    else:
+        raise CExportError(f"{t} node {n.name or out!r} combines {a!r} and {b!r}; the C generator converts "
+                           f"an elementwise {t} of a row and a constant only")
+    width[out] = width[x]
+    return _Op("binary", out, [x], const=_row_const(c, width[x], f"{t} node {n.name or out!r}"),
+               op={"Add": "+", "Sub": "-", "Mul": "*", "Div": "/"}[t], const_first=first)
+
+
+# ---- C text ----------------------------------------------------------------------------------
+
+def _f(v) -> str:
+    """A float32 literal that parses back to exactly ``v``."""
+    v = np.float32(v)
+    if not np.isfinite(v):
+        raise CExportError(f"the graph holds a non-finite constant {v}")
+    s = np.format_float_scientific(v, unique=True, trim="-")
+    if "e" not in s:
+        s += "e+00"
+    mant, exp = s.split("e")
+    if "." not in mant:
+        mant += ".0"
+    return f"{mant}e{exp}f"
+
+
+def _array(ctype: str, name: str, values, per_line: int = 8) -> str:
+    flat = np.asarray(values).reshape(-1)
+    if flat.dtype.kind == "f":
+        items = [_f(v) for v in flat]
+    else:
+        items = [str(int(v)) for v in flat]
+    lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
+    return f"static const {ctype} {name}[{len(flat)}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
+
+
+def _block_of(n_out: int, block: int) -> int:
+    return block if n_out >= block else max(4, -(-n_out // 4) * 4)
+
+
+def _pack(w: np.ndarray, blk: int) -> tuple[np.ndarray, int]:
+    """[n_in, n_out] -> [n_out_padded / blk][n_in][blk] (zero-padded outputs)."""
+    n_in, n_out = w.shape
+    padded = -(-n_out // blk) * blk
+    wp = np.zeros((n_in, padded), w.dtype)
+    wp[:, :n_out] = w
+    return wp.reshape(n_in, padded // blk, blk).transpose(1, 0, 2).copy(), padded
+
+
+def quantize_per_channel(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Symmetric int8 per output channel: ``w ~ q * scale``, ``scale = max|w[:, j]| / 127``."""
+    amax = np.abs(w).max(axis=0).astype(np.float32)
+    scale = np.where(amax > 0, amax / np.float32(127.0), np.float32(1.0)).astype(np.float32)
+    q = np.clip(np.rint(w / scale), -127, 127).astype(np.int8)
+    return q, scale
+
+
+_PRELUDE = """\
+typedef union { float f; uint32_t u; } lac_bits;
+
+/* tanh(x) as x P(x^2) / Q(x^2), clamped to [-%(clamp)s, %(clamp)s] (|error| < %(err)s in float32). */
+static inline float lac_tanh(float x) {
+    const float c = x > %(clampf)s ? %(clampf)s : (x < -%(clampf)s ? -%(clampf)s : x);
+    const float t = c * c;
+    const float p = %(p)s;
+    const float q = %(q)s;
+    const float r = c * p / q;
+    return r > 1.0f ? 1.0f : (r < -1.0f ? -1.0f : r);
+}
+
+/* GELU, tanh approximation (flax's and ONNX Gelu(approximate="tanh")). */
+static inline float lac_gelu(float x) {
+    return 0.5f * x * (1.0f + lac_tanh(%(k)s * (x + 4.4715e-02f * x * x * x)));
+}
+
+/* 1 if any of the n entries is NaN or inf (an exact test of the exponent bits). */
+static int lac_nonfinite(const float *x, int n) {
+    int i, bad = 0;
+    for (i = 0; i < n; ++i) {
+        lac_bits b;
+        b.f = x[i];
+        bad |= (b.u & 0x7f800000u) == 0x7f800000u;
+    }
+    return bad;
+}
+"""
+
+
+def _horner(coeffs) -> str:
+    expr = _f(coeffs[-1])
+    for c in reversed(coeffs[:-1]):
+        expr = f"({expr} * t + {_f(c)})"
+    return expr
+
+
+class _Buffers:
+    """Stack buffers, reused once a tensor is dead; each as wide as the widest (padded) tensor."""
+
+    def __init__(self):
+        self.free, self.count, self.of = [], 0, {}
+
+    def take(self, tensor: str) -> str:
+        if self.free:
+            name = self.free.pop()
+        else:
+            name, self.count = f"b{self.count}", self.count + 1
+        self.of[tensor] = name
+        return name
+
+    def release(self, tensor: str) -> None:
+        if tensor in self.of:
+            self.free.append(self.of.pop(tensor))
+
+
+def generate(model: bytes, header_name: str, description: dict, precision: str = "float32",
+             block: int = DEFAULT_BLOCK) -> tuple[str, str, dict]:
+    """``(c_source, header, info)`` for the ONNX ``model``; ``info`` has the parameter and multiply-add counts.
+
+    ``description`` (the artifact's metadata, JSON-able) is embedded as ``lac_description()``; the
+    header's digest and the generator's settings are added to it.
+    """
+    if precision not in ("float32", "int8"):
+        raise CExportError(f"unknown precision {precision!r}; choose float32 or int8")
+    if block < 4 or block % 4:
+        raise CExportError(f"block must be a positive multiple of 4, got {block}")
+    graph = read_graph(model)
+    width, inputs, ops = graph["width"], graph["inputs"], graph["ops"]
+    obs_dim = width[inputs[0]]
+    act_dim = width[graph["output"]]
+    extra = inputs[1:]
+    # last use of each tensor, for buffer reuse
+    last = {}
+    for k, op in enumerate(ops):
+        for i in op.ins:
+            last[i] = k
+    last[graph["output"]] = len(ops)
+    arrays, body, bufs = [], [], _Buffers()
+    params = macs = 0
+    widest = max([_padded(op, block) for op in ops] + [width[i] for i in inputs] + [4])
+    ptr = {name: name if k == 0 else f"in{k}" for k, name in enumerate(inputs)}
+    ptr[inputs[0]] = "obs"
+    for k, op in enumerate(ops):
+        srcs = [ptr[i] for i in op.ins]
+        n = width[op.out]
+        in_place = op.kind in ("gelu", "tanh", "relu", "clip", "binary", "copy") and op.ins[0] in bufs.of \
+            and last.get(op.ins[0]) == k
+        if in_place:  # elementwise over a tensor that dies here: write over it
+            dst = bufs.of.pop(op.ins[0])
+            bufs.of[op.out] = dst
+        else:  # the output never shares a buffer with an input (a dense layer reads while it writes)
+            dst = bufs.take(op.out)
+            for i in op.ins:
+                if last.get(i) == k:
+                    bufs.release(i)
+        ptr[op.out] = dst
+        src = srcs[0]
+        if op.kind == "dense":
+            n_in, n_out = op.weight.shape
+            blk = _block_of(n_out, block)
+            wname, bname = f"W{k}", f"B{k}"
+            params += op.weight.size + n_out
+            macs += n_in * n_out
+            if precision == "int8":
+                q, scale = quantize_per_channel(op.weight)
+                packed, padded = _pack(q, blk)
+                arrays.append(_array("int8_t", wname, packed, per_line=16))
+                sc = np.zeros(padded, np.float32)
+                sc[:n_out] = scale
+                arrays.append(_array("float", f"S{k}", sc))
+            else:
+                packed, padded = _pack(op.weight, blk)
+                arrays.append(_array("float", wname, packed))
+            bp = np.zeros(padded, np.float32)
+            bp[:n_out] = op.bias
+            arrays.append(_array("float", bname, bp))
+            wtype = "int8_t" if precision == "int8" else "float"
+            init = "0.0f" if precision == "int8" else f"{bname}[o + j]"
+            fin = f"acc[j] * S{k}[o + j] + {bname}[o + j]" if precision == "int8" else "acc[j]"
+            term = "(float)w[i * %d + j]" % blk if precision == "int8" else "w[i * %d + j]" % blk
+            body.append(f"""\
+    /* {op.out} = {op.ins[0]}[{n_in}] x W[{n_in} x {n_out}] + b, in blocks of {blk} outputs */
+    for (o = 0; o < {padded}; o += {blk}) {{
+        float acc[{blk}];
+        const {wtype} *w = {wname} + (long)o * {n_in};
+        for (j = 0; j < {blk}; ++j) acc[j] = {init};
+        for (i = 0; i < {n_in}; ++i) {{
+            const float xi = {src}[i];
+            for (j = 0; j < {blk}; ++j) acc[j] += xi * {term};
+        }}
+        for (j = 0; j < {blk}; ++j) {dst}[o + j] = {fin};
+    }}
+""")
+        elif op.kind in ("gelu", "tanh"):
+            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = lac_{op.kind}({src}[j]);\n")
+        elif op.kind == "relu":
+            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {src}[j] > 0.0f ? {src}[j] : 0.0f;\n")
+        elif op.kind == "copy":
+            if dst != src:
+                body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {src}[j];\n")
+        elif op.kind == "clip":
+            v = f"{src}[j]"
+            expr = v
+            if np.isfinite(op.hi):
+                expr = f"({v} > {_f(op.hi)} ? {_f(op.hi)} : {v})"
+            if np.isfinite(op.lo):
+                expr = f"({v} < {_f(op.lo)} ? {_f(op.lo)} : {expr})"
+            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {expr};\n")
+        elif op.kind == "binary":
+            if op.const.ndim == 0:
+                c = _f(op.const)
+            else:
+                cname = f"C{k}"
+                arrays.append(_array("float", cname, op.const))
+                c = f"{cname}[j]"
+            expr = f"{c} {op.op} {src}[j]" if op.const_first else f"{src}[j] {op.op} {c}"
+            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {expr};\n")
+        elif op.kind == "concat":
+            off = 0
+            for name, s in zip(op.ins, srcs):
+                body.append(f"    for (j = 0; j < {width[name]}; ++j) {dst}[{off} + j] = {s}[j];\n")
+                off += width[name]
+    out_ptr = ptr[graph["output"]]
+    body.append(f"    for (j = 0; j < {act_dim}; ++j) action[j] = {out_ptr}[j];\n")
+    guard = "LAC_POLICY_H"
+    extra_args = "".join(f", const float *in{k + 1}" for k in range(len(extra)))
+    extra_batch = "".join(f", const float *in{k + 1}" for k in range(len(extra)))
+    extra_call = "".join(f", in{k + 1} + r * {width[name]}" for k, name in enumerate(extra))
+    desc = dict(description)
+    desc["c"] = {"generator_version": GENERATOR_VERSION, "precision": precision, "block": int(block),
+                 "parameters": int(params), "multiply_adds": int(macs), "header": header_name,
+                 "extra_inputs": {name: width[name] for name in extra},
+                 "tanh": {"clamp": TANH_CLAMP, "max_abs_error": TANH_MAX_ABS_ERROR}}
+    space = lambda s: json.dumps(s, separators=(",", ":"))  # noqa: E731
+    header = f"""\
+/* LAC policy actor: generated by lac export --format c (generator {GENERATOR_VERSION}); do not edit.
+ * env {desc.get('env_id')}, preset {desc.get('preset')}, step {desc.get('training_step')}, {precision} weights.
+ * Source artifact sha256: {desc.get('source_sha256', 'unknown')}
+ * Observation space: {space(desc.get('observation_space'))}
+ * Action space: {space(desc.get('action_space'))}
+ * C99, no heap, no global mutable state, no library calls: safe from any number of threads. */
+#ifndef {guard}
+#define {guard}
+
+#define LAC_OBS_DIM {obs_dim}
+#define LAC_ACT_DIM {act_dim}
+#define LAC_GENERATOR_VERSION "{GENERATOR_VERSION}"
+#define LAC_SOURCE_SHA256 "{desc.get('source_sha256', '')}"
+#define LAC_PRECISION "{precision}"
+
+#ifdef __cplusplus
+extern "C" {{
+#endif
+
+/* One observation (LAC_OBS_DIM floats) -> one action (LAC_ACT_DIM floats, in the action space's units).
+ * Returns 0; or 1 for an observation holding NaN or inf, whose action is then all NaN. */
+int lac_act(const float *obs, float *action{extra_args});
+
+/* n observations (row-major, n x LAC_OBS_DIM) -> n actions; returns the number of rows refused (NaN actions). */
+long lac_act_batch(const float *obs, float *action, long n{extra_batch});
+
+/* The artifact's description (JSON): spaces, training run, parity figures. */
+const char *lac_description(void);
+
+#ifdef __cplusplus
+}}
+#endif
+
+#endif /* {guard} */
+"""
+    desc["c"]["header_sha256"] = hashlib.sha256(header.encode()).hexdigest()
+    description_text = json.dumps(desc, sort_keys=True, default=_json_default)
+    buffers = "".join(f"    float b{i}[{widest}];\n" for i in range(bufs.count))
+    prelude = _PRELUDE % {"clamp": TANH_CLAMP, "clampf": _f(TANH_CLAMP), "err": f"{TANH_MAX_ABS_ERROR:g}",
+                          "p": _horner(TANH_P), "q": _horner(TANH_Q), "k": _f(GELU_K)}
+    source = f"""\
+/* LAC policy actor: generated by lac export --format c (generator {GENERATOR_VERSION}); do not edit.
+ * {params} parameters, {macs} multiply-adds per action, {precision} weights in blocks of {block} outputs.
+ * Header {header_name} sha256: {desc["c"]["header_sha256"]} */
+#include <stdint.h>
+#include "{header_name}"
+
+{prelude}
+{''.join(arrays)}
+static const char lac_description_text[] = {_c_string(description_text)};
+
+const char *lac_description(void) {{
+    return lac_description_text;
+}}
+
+int lac_act(const float *obs, float *action{extra_args}) {{
+{buffers}    int i, j, o;
+    if (lac_nonfinite(obs, {obs_dim}){''.join(f' || lac_nonfinite(in{k + 1}, {width[name]})' for k, name in enumerate(extra))}) {{
+        lac_bits nan;
+        nan.u = 0x7fc00000u;
+        for (j = 0; j < {act_dim}; ++j) action[j] = nan.f;
+        return 1;
+    }}
+    (void)i;
+    (void)o;
+{''.join(body)}    return 0;
+}}
+
+long lac_act_batch(const float *obs, float *action, long n{extra_batch}) {{
+    long r, refused = 0;
+    for (r = 0; r < n; ++r) refused += lac_act(obs + r * {obs_dim}, action + r * {act_dim}{extra_call});
+    return refused;
+}}
+"""
+    source = seal_c(source)
+    info = {"parameters": int(params), "multiply_adds": int(macs), "obs_dim": obs_dim, "act_dim": act_dim,
+            "extra_inputs": {name: width[name] for name in extra}, "description": desc}
+    return source, header, info
+
+
+def _padded(op: _Op, block: int) -> int:
+    if op.kind != "dense":
+        return 0
+    n_out = op.weight.shape[1]
+    blk = _block_of(n_out, block)
+    return -(-n_out // blk) * blk
+
+
+def _json_default(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
+
+
+def _c_string(text: str, width: int = 100) -> str:
+    """A C string literal (split into adjacent literals) holding ``text`` exactly."""
+    esc = text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
+    parts = [esc[i:i + width] for i in range(0, len(esc), width)] or [""]
+    # never split inside an escape sequence
+    fixed, carry = [], ""
+    for p in parts:
+        p = carry + p
+        cut = len(p) - (len(p) - len(p.rstrip("\\")))
+        trailing = len(p) - cut
+        carry = "\\" if trailing % 2 else ""
+        fixed.append(p[:-1] if carry else p)
+    if carry:
+        fixed[-1] += carry
+    return "\n    ".join(f'"{p}"' for p in fixed)
+
+
+__all__ = ["CExportError", "DEFAULT_BLOCK", "GENERATOR_VERSION", "SUPPORTED_OPS", "TANH_MAX_ABS_ERROR", "generate",
+           "quantize_per_channel", "read_graph"]

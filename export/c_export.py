@@ -1,0 +1,176 @@
+"""``lac export RUN --format c``: the ONNX artifact's graph as a C99 actor, compiled here and parity-gated.
+
+From a run directory, the float ONNX artifact is built first (with its own parity gate against JAX), the
+C source is generated from its graph, compiled with the host compiler, and compared with the JAX actor on
+the same parity set (1e-5). From an existing ``policy.onnx``, the reference is that file on ONNX Runtime
+(itself gated against JAX when it was exported), on observations drawn from its spaces. int8 weights
+record their action error and pass the same success gate as ``--quantize int8`` for ONNX and TFLite.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from export.c_actor import DEFAULT_BLOCK, CExportError, generate
+from export.parity import TOLERANCE, measure, parity_observations
+from lac.atomic import atomic_write_text
+from runtime.integrity import sha256_bytes
+
+C_TOLERANCE = TOLERANCE["onnx"]
+
+
+def c_paths(out: Path) -> tuple[Path, Path]:
+    out = Path(out)
+    if out.suffix != ".c":
+        raise CExportError(f"--out for a C export names the .c file (its .h goes beside it), got {out}")
+    return out, out.with_suffix(".h")
+
+
+def default_c_path(base: Path, quantize: str | None) -> Path:
+    return Path(base) / (f"policy.{quantize}.c" if quantize else "policy.c")
+
+
+def _source(source: Path, checkpoint_file, opset: int, parity_n: int):
+    """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir)``."""
+    from export.artifact import _actor_fn, export_policy
+    from export.parity import parity_observations as draw
+    from runtime.backends import BackendError, OnnxBackend
+
+    if source.is_file():
+        try:
+            engine = OnnxBackend.from_path(source, verify=True)
+        except BackendError as e:
+            raise CExportError(str(e)) from None
+        meta = engine.metadata
+        if not meta or meta.get("format") != "lac-policy":
+            raise CExportError(f"{source} is not a LAC ONNX policy (no lac_policy description)")
+        if meta.get("precision", "float32") != "float32":
+            raise CExportError(f"{source} is a {meta['precision']} artifact; the C generator starts from a float32 "
+                               f"graph (quantize with --quantize int8 on the C export instead)")
+        low = np.asarray(meta["observation_space"]["low"], float)
+        high = np.asarray(meta["observation_space"]["high"], float)
+        obs, how = draw(None, low, high, n=parity_n)
+        return source.read_bytes(), meta, engine.run, obs, how, f"onnxruntime on {source.name}", None
+    import jax
+
+    from lac.data.loading import DatasetError
+    from lac.train import restore
+
+    with tempfile.TemporaryDirectory(prefix="lac-c-export-") as d:
+        onnx_path, meta = export_policy(source, "onnx", out=Path(d) / "policy.onnx", opset=opset,
+                                        checkpoint_file=checkpoint_file, parity_n=parity_n)
+        model = onnx_path.read_bytes()
+    run, state, _, _ = restore(source, checkpoint_file, make_env=False)
+    reference = jax.jit(_actor_fn(run, state, meta["action_space"]))
+    try:
+        dataset_obs = run.train_data.observations
+    except (AttributeError, DatasetError):
+        dataset_obs = None
+    low = np.asarray(meta["observation_space"]["low"], float)
+    high = np.asarray(meta["observation_space"]["high"], float)
+    obs, how = parity_observations(dataset_obs, low, high, n=parity_n)
+    return model, meta, (lambda x: np.asarray(reference(x))), obs, how, "jax", source
+
+
+def export_c(source, out=None, quantize: str | None = None, checkpoint_file=None, opset: int = 20,
+             parity_n: int = 1000, block: int = DEFAULT_BLOCK, tolerance: float | None = None,
+             max_success_drop: float = 0.05, gate_episodes: int = 50, gate_seed: int = 0,
+             progress: bool = False) -> tuple[Path, dict]:
+    """Write ``policy.c`` and ``policy.h`` (``policy.int8.*`` for int8) for a run directory or a ``.onnx`` file.
+
+    Refused (nothing written) past ``tolerance`` (1e-5) against the reference for float32, or past
+    ``max_success_drop`` of success against the float C actor over ``gate_episodes`` for int8.
+    """
+    from export.artifact import ExportError
+    from runtime.native import find_compiler
+
+    if quantize not in (None, "int8"):
+        raise ExportError(f"unknown quantization {quantize!r}; choose int8 (or none for float32)")
+    source = Path(source)
+    if not source.exists():
+        raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
+    if find_compiler() is None:
+        raise ExportError("the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
+                          "or clang; $CC): e.g. apt-get install gcc")
+    model, meta, reference, obs, how, ref_name, run_dir = _source(source, checkpoint_file, opset, parity_n)
+    if meta.get("noise"):
+        raise CExportError(f"{meta.get('family')} artifacts take noise as a second input; the C export converts "
+                           f"the deterministic family's actors")
+    base = run_dir if run_dir is not None else source.parent
+    c_path, h_path = c_paths(Path(out) if out is not None else default_c_path(base, quantize))
+    desc = {k: v for k, v in meta.items() if k not in ("parity", "quantization", "opset", "conversion_seconds",
+                                                       "input_check_output", "description_sha256")}
+    desc.update(artifact="c", source_artifact="onnx", source_sha256=sha256_bytes(model))
+    t0 = time.time()
+    with tempfile.TemporaryDirectory(prefix="lac-c-gate-") as work:
+        return _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_path, h_path, quantize,
+                               block, tolerance, max_success_drop, gate_episodes, gate_seed, progress, Path(work), t0)
+
+
+def _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_path, h_path, quantize, block,
+                    tolerance, max_success_drop, gate_episodes, gate_seed, progress, work: Path, t0: float):
+    from export.artifact import ExportError, ParityError, QuantizationGateError, _success_gate
+    from runtime.native import NativeBackend, build
+
+    builds = []
+
+    def compile_and_run(precision: str, parity: dict | None):
+        """Generate, compile (the flags the native backend uses) and load; the description carries ``parity``."""
+        d = dict(desc, precision=precision)
+        if parity is not None:
+            d["parity"] = parity
+        src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block)
+        tmp = work / str(len(builds))
+        tmp.mkdir()
+        (tmp / c_path.name).write_text(src)
+        (tmp / h_path.name).write_text(hdr)
+        lib = build(tmp / c_path.name, out=tmp / "policy.so")
+        builds.append(lib)
+        return src, hdr, NativeBackend(lib, source=str(tmp / c_path.name))
+
+    _, _, float_c = compile_and_run("float32", None)
+    tol = C_TOLERANCE if tolerance is None else float(tolerance)
+    parity = measure(reference, float_c.run, obs)
+    parity.update(tolerance=tol, source=how, reference=ref_name)
+    if not parity["max_abs"] <= tol:
+        raise ParityError(f"C export of {source} failed parity: max |C - {ref_name}| = {parity['max_abs']:.3g} > "
+                          f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written")
+    quantization = None
+    if quantize:
+        _, _, int8_c = compile_and_run("int8", None)
+        error = measure(reference, int8_c.run, obs)
+        error.update(source=how, reference=ref_name)
+        gate = _success_gate(float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop,
+                             progress)
+        quantization = {"scheme": "int8", "recipe": "per-output-channel symmetric int8 weights (max|w|/127), "
+                        "float32 activations and accumulation", "float_parity": parity, "action_error": error,
+                        "gate": gate}
+        if gate["success_drop"] > max_success_drop:
+            raise QuantizationGateError(
+                f"int8 C export of {source} refused: success {100 * gate['int8_success']:.1f}% against "
+                f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes, a drop of "
+                f"{100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} allowed (max action error "
+                f"{error['max_abs']:.3g}); no file was written")
+        parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
+    record = dict(parity)
+    if quantization is not None:
+        record["quantization"] = quantization
+    src, hdr, final = compile_and_run(quantize or "float32", record)
+    # The final source differs from the gated one only in its description string: check it computes the same.
+    check = np.abs(final.run(obs[:64]) - (int8_c if quantize else float_c).run(obs[:64])).max()
+    if check != 0.0:
+        raise ExportError(f"the C actor with its description computes differently ({check:.3g}); not written")
+    c_path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(h_path, hdr)
+    atomic_write_text(c_path, src)
+    meta_out = dict(final.metadata)
+    meta_out["c_files"] = {"source": str(c_path), "header": str(h_path), "source_bytes": len(src.encode()),
+                           "seconds": round(time.time() - t0, 2)}
+    return c_path, meta_out
+
+
+__all__ = ["C_TOLERANCE", "c_paths", "default_c_path", "export_c"]

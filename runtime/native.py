@@ -1,0 +1,241 @@
+"""The native backend: a generated C actor (``lac export --format c``) compiled into a shared library, called
+through ctypes. No inference engine at all: the base install's numpy and a C compiler (or a prebuilt library).
+
+``lac.load("policy.c")`` verifies the source's ``lac_sha256`` seal and its header's digest, compiles the pair
+once into a cache (``$LAC_NATIVE_CACHE``, default ``~/.cache/lac/native``; the key covers both files, the
+compiler and its flags), and serves the library. A library from that cache, or one built elsewhere by
+:func:`build`, loads directly (``lac.load("policy.so")``) with the JSON record beside it, which holds its
+digest. The C function keeps no state, so the library is shared by every thread; each thread has its own
+input and output rows, and ctypes releases the GIL for the call.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import json
+import os
+import re
+import shutil
+import subprocess
+import tempfile
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from runtime.backends import BackendError, _PerThread, _read, sidecar_path
+from runtime.integrity import IntegrityError, c_digest_state, json_digest_ok, seal_json, sha256_bytes
+
+NATIVE_FORMAT = "lac-native"
+# -ffp-contract=fast: fused multiply-adds (ISO C modes turn contraction off); no -ffast-math, so NaN tests
+# and the order of operations stay IEEE.
+BASE_FLAGS = ("-std=c99", "-O3", "-ffp-contract=fast", "-fPIC", "-shared")
+_LOCK = threading.Lock()
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("LAC_NATIVE_CACHE") or Path.home() / ".cache" / "lac" / "native")
+
+
+def find_compiler() -> str | None:
+    """``$CC``, else ``cc``, ``gcc`` or ``clang`` on the PATH."""
+    for name in ([os.environ["CC"]] if os.environ.get("CC") else []) + ["cc", "gcc", "clang"]:
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def _compiler_id(cc: str) -> str:
+    try:
+        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30).stdout
+    except (OSError, subprocess.SubprocessError):
+        out = ""
+    return out.splitlines()[0] if out else cc
+
+
+def _native_flags(cc: str) -> list[str]:
+    """``-march=native`` where the compiler takes it (x86-64 and aarch64 gcc/clang), for this machine's SIMD."""
+    with tempfile.TemporaryDirectory(prefix="lac-cc-") as d:
+        probe = Path(d) / "p.c"
+        probe.write_text("int lac_probe(void) { return 0; }\n")
+        ok = subprocess.run([cc, "-march=native", "-c", str(probe), "-o", str(Path(d) / "p.o")],
+                            capture_output=True).returncode == 0
+    return ["-march=native"] if ok else []
+
+
+def header_of(source: bytes) -> str:
+    m = re.search(rb'#include "([^"]+)"', source)
+    if not m:
+        raise BackendError("the C source includes no header (a LAC C actor includes its own .h)")
+    return m.group(1).decode()
+
+
+def verify_pair(c_path: Path, source: bytes) -> tuple[bytes, str]:
+    """The header's bytes after checking the source's seal and the header's recorded digest; and the state."""
+    try:
+        state = c_digest_state(source)
+    except IntegrityError as e:
+        raise BackendError(f"{c_path} failed its integrity check ({e}): the file was corrupted or modified after "
+                           f"export. Re-export it: lac export RUN_DIR --format c") from None
+    h_path = c_path.parent / header_of(source)
+    header = _read(h_path)
+    m = re.search(rb"\n \* Header \S+ sha256: ([0-9a-f]{64}) \*/\n", source)
+    if state == "ok":
+        if m is None or m.group(1).decode() != sha256_bytes(header):
+            raise BackendError(f"{h_path} does not match the digest its source {c_path.name} records: the header "
+                               f"was corrupted, edited or belongs to another export. Re-export: lac export RUN_DIR "
+                               f"--format c")
+    return header, state
+
+
+def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
+    """Compile a verified C actor into a shared library with its JSON record (``<lib>.json``); return the path.
+
+    ``out`` defaults to the cache entry for the source, compiler and flags (reused if present and intact).
+    """
+    c_path = Path(c_path)
+    source = _read(c_path)
+    header, _ = verify_pair(c_path, source)
+    cc = cc or find_compiler()
+    if cc is None:
+        raise BackendError(f"{c_path} needs a C compiler to load (none of $CC, cc, gcc, clang is on the PATH); "
+                           f"install one (e.g. apt-get install gcc), or build the library elsewhere with "
+                           f"lac.native.build and load the .so with its .json beside it")
+    flags = list(BASE_FLAGS) + (_native_flags(cc) if native else [])
+    cid = _compiler_id(cc)
+    key = hashlib.sha256(source + b"\0" + header + b"\0" + cid.encode() + b"\0" + " ".join(flags).encode()
+                         + b"\0" + os.uname().machine.encode()).hexdigest()[:32]
+    target = Path(out) if out is not None else cache_dir() / f"{key}.so"
+    with _LOCK:
+        if out is None and target.exists() and sidecar_path(target).exists():
+            try:
+                _check_library(target)
+                return target
+            except BackendError:
+                pass  # a damaged cache entry is rebuilt
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix="lac-native-", dir=target.parent) as d:
+            src = Path(d) / c_path.name
+            src.write_bytes(source)
+            (Path(d) / header_of(source)).write_bytes(header)
+            tmp = Path(d) / "lib.so"
+            res = subprocess.run([cc, *flags, str(src), "-o", str(tmp)], capture_output=True, text=True)
+            if res.returncode != 0:
+                raise BackendError(f"compiling {c_path} with {cc} failed: {res.stderr.strip()[:500]}")
+            lib = tmp.read_bytes()
+            record = seal_json({"format": NATIVE_FORMAT, "sha256": sha256_bytes(lib),
+                                "source_sha256": sha256_bytes(source), "compiler": cid, "flags": flags,
+                                "machine": os.uname().machine})
+            side = Path(d) / "lib.so.json"
+            side.write_text(json.dumps(record, indent=2) + "\n")
+            os.replace(tmp, target)
+            os.replace(side, sidecar_path(target))
+    return target
+
+
+def _check_library(path: Path) -> dict:
+    side = sidecar_path(path)
+    if not side.exists():
+        raise BackendError(f"{path} has no record {side.name} beside it (its digest); build the library with "
+                           f"lac.native.build, or load the .c file")
+    try:
+        record = json.loads(side.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BackendError(f"{side} is not valid JSON ({e})") from None
+    if not isinstance(record, dict) or record.get("format") != NATIVE_FORMAT:
+        raise BackendError(f"{side} is not a LAC native library record")
+    if json_digest_ok(record) is not True:
+        raise BackendError(f"{side} failed its integrity check (its description_sha256 does not match)")
+    digest = sha256_bytes(_read(path))
+    if record.get("sha256") != digest:
+        raise BackendError(f"{path} does not match its record {side.name} (sha256 {digest[:12]}... vs "
+                           f"{str(record.get('sha256'))[:12]}...): the library is truncated, corrupted or replaced")
+    return record
+
+
+class NativeBackend(_PerThread):
+    """A compiled C actor behind the backend interface (``run`` for batches, ``act1`` for one observation)."""
+
+    name = "native"
+
+    def __init__(self, lib_path: Path, source: str = "<native>"):
+        try:
+            lib = ctypes.CDLL(str(lib_path))
+        except OSError as e:
+            raise BackendError(f"{source}: the library cannot be loaded ({e})") from None
+        try:
+            self._act = lib.lac_act
+            self._batch = lib.lac_act_batch
+            describe = lib.lac_description
+        except AttributeError as e:
+            raise BackendError(f"{source} is not a LAC C actor (missing {e})") from None
+        self._act.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
+        self._act.restype = ctypes.c_int
+        self._batch.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_long]
+        self._batch.restype = ctypes.c_long
+        describe.restype = ctypes.c_char_p
+        try:
+            self.metadata = json.loads(describe().decode())
+        except (ValueError, UnicodeDecodeError) as e:
+            raise BackendError(f"{source} carries an unreadable description ({e})") from None
+        c = self.metadata.get("c", {})
+        if c.get("extra_inputs"):
+            raise BackendError(f"{source} takes inputs {list(c['extra_inputs'])} beyond the observation; the native "
+                               f"backend serves deterministic actors")
+        self._lib = lib  # keeps the library loaded
+        self.obs_dim = int(np.prod(self.metadata["observation_space"]["shape"]))
+        self.act_dim = int(np.prod(self.metadata["action_space"]["shape"]))
+        self.integrity = "unverified"
+        self._init_threads()
+
+    @classmethod
+    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> "NativeBackend":
+        """A ``.c`` actor (compiled into the cache on first use) or a built ``.so`` with its ``.json`` record."""
+        path = Path(path)
+        if path.suffix == ".c":
+            source = _read(path)
+            if verify:
+                _, state = verify_pair(path, source)
+            else:
+                state = "unverified"
+            lib = build(path)
+            backend = cls(lib, source=str(path))
+            backend.integrity = {"ok": "verified", "absent": "absent"}.get(state, state)
+            backend.library = lib
+            return backend
+        if verify:
+            _check_library(path)
+        backend = cls(path, source=str(path))
+        backend.integrity = "verified" if verify else "unverified"
+        backend.library = path
+        return backend
+
+    def run(self, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
+        """A C-contiguous float32 batch ``(B, obs_dim)`` -> ``(B, act_dim)`` (rows with NaN or inf give NaN)."""
+        x = np.ascontiguousarray(x, np.float32)
+        if x.ndim != 2 or x.shape[1] != self.obs_dim:
+            raise ValueError(f"expected a (B, {self.obs_dim}) batch, got {x.shape}")
+        y = np.empty((x.shape[0], self.act_dim), np.float32)
+        self._batch(x.ctypes.data, y.ctypes.data, x.shape[0])
+        return y
+
+    def _make_act1(self):
+        x = np.zeros(self.obs_dim, np.float32)
+        y = np.zeros(self.act_dim, np.float32)
+        call, px, py = self._act, x.ctypes.data, y.ctypes.data
+        copyto = np.copyto
+        allow = self.allow_nonfinite
+
+        def act1(obs):
+            copyto(x, obs)  # a float64 observation is converted here, into the bound row
+            if call(px, py) and not allow:  # the C function refused a NaN or inf entry
+                return None
+            return y.copy()
+
+        act1._keep = (x, y)
+        return act1
+
+
+__all__ = ["NativeBackend", "build", "cache_dir", "find_compiler", "verify_pair"]
