@@ -331,7 +331,7 @@ def generate(model: bytes, header_name: str, description: dict, precision: str =
     last[graph["output"]] = len(ops)
     arrays, body, bufs = [], [], _Buffers()
     params = macs = 0
-    widest = max([_padded(op, block) for op in ops] + [width[i] for i in inputs] + [4])
+    widest = max([_padded(op, block) for op in ops] + list(width.values()) + [4])  # every tensor fits any buffer
     ptr = {name: name if k == 0 else f"in{k}" for k, name in enumerate(inputs)}
     ptr[inputs[0]] = "obs"
     for k, op in enumerate(ops):
@@ -422,6 +422,7 @@ def generate(model: bytes, header_name: str, description: dict, precision: str =
     extra_call = "".join(f", in{k + 1} + r * {width[name]}" for k, name in enumerate(extra))
     desc = dict(description)
     desc["c"] = {"generator_version": GENERATOR_VERSION, "precision": precision, "block": int(block),
+                 "obs_dim": int(obs_dim), "act_dim": int(act_dim),
                  "parameters": int(params), "multiply_adds": int(macs), "header": header_name,
                  "extra_inputs": {name: width[name] for name in extra},
                  "tanh": {"clamp": TANH_CLAMP, "max_abs_error": TANH_MAX_ABS_ERROR}}

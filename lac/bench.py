@@ -13,9 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from lac.errors import UserError
-from runtime.latency import Protocol, machine_info, onnx_runner, summarize, tflite_runner, time_calls
+from runtime.latency import (Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner,
+                             time_calls)
 
-BACKENDS = ("onnxruntime", "tflite", "jax")
+BACKENDS = ("onnxruntime", "tflite", "native", "jax")
+FORMAT_BACKEND = {"onnx": "onnxruntime", "tflite": "tflite", "c": "native"}
 UNTRAINED_NOTE = ("Reference actors are untrained graphs with each method's inference structure (network "
                   "size, denoising/integration steps, candidate sampling and critic selection): their latency "
                   "depends on structure, not weights. LAC actors given as artifacts are the real exported actors.")
@@ -78,7 +80,7 @@ def _artifact_entry(path: Path) -> dict:
                                                   bool(meta.get("critic_in_graph", family == "idql"))),
              "source": str(policy.source), "artifact": meta["artifact"], "preset": preset, "precision": precision,
              "family": family, "noise_shape": list(noise.get("shape", [])),
-             "bytes": Path(policy.source).stat().st_size,
+             "bytes": Path(getattr(policy._backend, "library", policy.source)).stat().st_size,
              "env_id": meta.get("env_id"), "training_step": meta.get("training_step"),
              "parity_max_abs": (meta.get("parity") or {}).get("max_abs"),
              "obs_dim": int(policy.observation_space.shape[0])}
@@ -198,21 +200,43 @@ def run_latency(policies=(), baselines: str = "all", backends=("onnxruntime",), 
 
 def _make_call(entry, fn, inputs, backend, protocol: Protocol, ref):
     if fn is None:  # a LAC artifact: its own file, on the engine that reads its format
-        fmt = entry["artifact"]
-        if (fmt == "onnx") != (backend == "onnxruntime") or backend == "jax":
+        if FORMAT_BACKEND.get(entry["artifact"]) != backend:
             return None
         rng = np.random.default_rng(1)
         inputs = [rng.normal(size=(protocol.batch, entry["obs_dim"])).astype(np.float32)]
         if entry.get("noise_shape"):
             inputs.append(rng.standard_normal((protocol.batch, *entry["noise_shape"]), dtype=np.float32))
+        if backend == "native":
+            return native_runner(entry["source"], tuple(inputs))
         model = Path(entry["source"]).read_bytes()
         runner = onnx_runner if backend == "onnxruntime" else tflite_runner
         return runner(model, tuple(inputs), protocol.threads)
+    if backend == "native":  # a reference graph the C generator converts (the deterministic ones)
+        return _native_reference(ref.to_onnx_bytes(fn, inputs), inputs)
     if backend == "onnxruntime":
         return onnx_runner(ref.to_onnx_bytes(fn, inputs), inputs, protocol.threads)
     if backend == "tflite":
         return tflite_runner(ref.to_tflite_bytes(fn, inputs), inputs, protocol.threads)
     return _jax_runner(fn, inputs)
+
+
+def _native_reference(model: bytes, inputs):
+    """A reference graph as C, compiled into the native cache; None for a graph the generator does not convert
+    (a generative one: it takes noise, and its sampling loop uses operators beyond the deterministic set)."""
+    import tempfile
+
+    from export.c_actor import CExportError, generate
+
+    if len(inputs) > 1:
+        return None
+    try:
+        src, hdr, _ = generate(model, "reference.h", {})
+    except CExportError:
+        return None
+    d = Path(tempfile.mkdtemp(prefix="lac-bench-native-"))
+    (d / "reference.c").write_text(src)
+    (d / "reference.h").write_text(hdr)
+    return native_runner(d / "reference.c", inputs)
 
 
 def markdown_table(doc: dict) -> str:

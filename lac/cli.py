@@ -262,6 +262,9 @@ def _add_export(sub) -> None:
                    help="int8 gate: largest allowed drop in success, in percentage points (default 5)")
     p.add_argument("--gate-episodes", type=int, default=50, help="int8 gate: evaluation episodes (default 50)")
     p.add_argument("--gate-seed", type=int, default=0, help="int8 gate: seed of the evaluation episodes")
+    p.add_argument("--c-block", type=int, default=64, metavar="N",
+                   help="c: output channels per packed weight block (default 64, for SIMD hosts; 16 on a "
+                        "Cortex-M: docs/edge.md)")
 
 
 def _run_export(args) -> int:
@@ -298,7 +301,7 @@ def _run_export_c(args) -> int:
     from export.c_export import export_c
 
     path, meta = export_c(args.run_dir, args.out, quantize=args.quantize, checkpoint_file=args.checkpoint,
-                          opset=args.opset, max_success_drop=args.max_success_drop / 100.0,
+                          opset=args.opset, block=args.c_block, max_success_drop=args.max_success_drop / 100.0,
                           gate_episodes=args.gate_episodes, gate_seed=args.gate_seed, progress=True)
     c, par = meta["c"], meta["parity"]
     header = Path(meta["c_files"]["header"])

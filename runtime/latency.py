@@ -1,6 +1,7 @@
 """The batch-1 latency harness (Appendix B protocol): warm-up, then timed calls, one loop for all graphs.
 
-JAX-free: it times ONNX Runtime and LiteRT sessions; the ``lac bench`` command adds a JAX runner.
+JAX-free: it times ONNX Runtime and LiteRT sessions and the native C actor; the ``lac bench`` command adds
+a JAX runner.
 """
 
 from __future__ import annotations
@@ -89,6 +90,27 @@ def tflite_runner(model: bytes, inputs: Sequence[np.ndarray], threads: int = 1) 
         return interp.get_tensor(out)
 
     call._keepalive = model  # the interpreter reads from this buffer
+    return call
+
+
+def native_runner(path, inputs: Sequence[np.ndarray]) -> Callable[[], object]:
+    """The C actor's own function (``lac_act``, or ``lac_act_batch`` for a batch) on bound buffers, through ctypes.
+
+    ``path``: a ``.c`` actor (compiled into the native cache on first use) or a built library with its record.
+    """
+    from runtime.native import NativeBackend
+
+    backend = NativeBackend.from_path(path)
+    x = np.ascontiguousarray(inputs[0], np.float32)
+    y = np.empty((x.shape[0], backend.act_dim), np.float32)
+    px, py = x.ctypes.data, y.ctypes.data
+    if x.shape[0] == 1:
+        act = backend._act
+        call = lambda: act(px, py)  # noqa: E731
+    else:
+        batch, n = backend._batch, x.shape[0]
+        call = lambda: batch(px, py, n)  # noqa: E731
+    call._keep = (backend, x, y)
     return call
 
 

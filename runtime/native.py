@@ -185,8 +185,15 @@ class NativeBackend(_PerThread):
             raise BackendError(f"{source} takes inputs {list(c['extra_inputs'])} beyond the observation; the native "
                                f"backend serves deterministic actors")
         self._lib = lib  # keeps the library loaded
-        self.obs_dim = int(np.prod(self.metadata["observation_space"]["shape"]))
-        self.act_dim = int(np.prod(self.metadata["action_space"]["shape"]))
+        try:  # the sizes the code was generated with; the spaces must agree with them
+            self.obs_dim, self.act_dim = int(c["obs_dim"]), int(c["act_dim"])
+        except (KeyError, TypeError, ValueError):
+            raise BackendError(f"{source}: its description does not give the actor's sizes (c.obs_dim, c.act_dim); "
+                               f"re-export it with lac export --format c") from None
+        for key, dim in (("observation_space", self.obs_dim), ("action_space", self.act_dim)):
+            space = self.metadata.get(key)
+            if space is not None and int(np.prod(space.get("shape", [dim]))) != dim:
+                raise BackendError(f"{source}: its {key} {space.get('shape')} disagrees with the code's {dim}")
         self.integrity = "unverified"
         self._init_threads()
 

@@ -51,3 +51,40 @@ def exported_runs(tiny_data_dir, tmp_path_factory):
         tflite_path, _ = export_policy(run_dir, "tflite")
         out[name] = {"run_dir": run_dir, "onnx": onnx_path, "tflite": tflite_path}
     return out
+
+
+@pytest.fixture(scope="session")
+def c_exports(exported_runs, tmp_path_factory):
+    """The LAC-S run's actor as C: float32 and int8 (gate of one episode), in a directory of their own."""
+    from export.c_export import export_c
+
+    d = tmp_path_factory.mktemp("c-actor")
+    run_dir = exported_runs["lac-s"]["run_dir"]
+    f, fmeta = export_c(run_dir, out=d / "policy.c")
+    q, qmeta = export_c(run_dir, out=d / "policy.int8.c", quantize="int8", gate_episodes=1)
+    return {"float32": f, "int8": q, "meta": {"float32": fmeta, "int8": qmeta}, "run_dir": run_dir}
+
+
+@pytest.fixture(scope="session")
+def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
+    """Every kind of artifact the runtime serves: float/int8 x ONNX/TFLite (LAC-S), a generative family's
+    ONNX and TFLite (FQL), and the C actor (float32 and int8) on the native backend."""
+    from export.artifact import export_policy
+    from lac.config import make_config
+    from lac.train import train
+
+    run_dir = exported_runs["lac-s"]["run_dir"]
+    out = {"onnx": exported_runs["lac-s"]["onnx"], "tflite": exported_runs["lac-s"]["tflite"]}
+    d = tmp_path_factory.mktemp("kinds")
+    for fmt in ("onnx", "tflite"):
+        out[f"int8-{fmt}"], _ = export_policy(run_dir, fmt, out=d / f"policy.int8.{fmt}", quantize="int8",
+                                              gate_episodes=1)
+    cfg = make_config("tiny", family="fql", flow_steps=2, env="puzzle-3x3-play-singletask-task1-v0",
+                      data_dir=str(tiny_data_dir), steps=4, eval_episodes=0, actor_hidden=(32, 32),
+                      log_every=2, checkpoint_every=4, progress=False, batch_size=16)
+    fql = d / "fql"
+    train(cfg, run_dir=fql, log=lambda *_: None)
+    for fmt in ("onnx", "tflite"):
+        out[f"fql-{fmt}"], _ = export_policy(fql, fmt)
+    out["c"], out["int8-c"] = c_exports["float32"], c_exports["int8"]
+    return out

@@ -269,9 +269,15 @@ def test_a_policy_shared_by_threads_gives_each_call_its_own_action(exported_runs
     np.testing.assert_array_equal(p.act(x[0]), serial_single[0])
 
 
-@pytest.mark.parametrize("fmt", ["onnx", "tflite"])
-def test_nonfinite_input_is_refused_on_every_backend(exported_runs, fmt):
-    p = lac.load(exported_runs["lac-s"][fmt])
+KINDS = ["onnx", "tflite", "int8-onnx", "int8-tflite", "fql-onnx", "fql-tflite", "c", "int8-c"]
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_nonfinite_input_is_refused_on_every_backend(artifact_kinds, kind, tmp_path, monkeypatch):
+    """Every artifact kind (float/int8 x ONNX/TFLite/C, deterministic and generative), one observation and a
+    batch, float32 and float64."""
+    monkeypatch.setenv("LAC_NATIVE_CACHE", str(tmp_path))
+    p = lac.load(artifact_kinds[kind], seed=0)
     for value in (np.nan, np.inf, -np.inf):
         for pos in (0, 27, 54):
             x = np.zeros(55, np.float32)
@@ -286,4 +292,17 @@ def test_nonfinite_input_is_refused_on_every_backend(exported_runs, fmt):
     assert p.act(big).shape == (5,)
     assert p.act(np.zeros(55, np.float32)[::1]).shape == (5,)
     strided = np.zeros((55, 2), np.float32)[:, 0]  # a non-contiguous view
-    np.testing.assert_array_equal(p.act(strided), p.act(np.zeros(55, np.float32)))
+    p.reseed(1)
+    a = p.act(strided)
+    p.reseed(1)
+    np.testing.assert_array_equal(a, p.act(np.zeros(55, np.float32)))
+    x64 = np.random.default_rng(4).normal(size=55)  # MuJoCo's float64 observations
+    for bad in (np.nan, np.inf, 1e39):  # 1e39 is finite in float64, inf in float32
+        y = x64.copy()
+        y[9] = bad
+        with pytest.raises(ValueError, match="NaN or inf|outside float32's range"):
+            p.act(y)
+    p.reseed(2)
+    a = p.act(x64)
+    p.reseed(2)
+    np.testing.assert_array_equal(a, p.act(x64.astype(np.float32)))
