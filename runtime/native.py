@@ -55,14 +55,19 @@ def _compiler_id(cc: str) -> str:
     return out.splitlines()[0] if out else cc
 
 
-def _native_flags(cc: str) -> list[str]:
-    """``-march=native`` where the compiler takes it (x86-64 and aarch64 gcc/clang), for this machine's SIMD."""
+def native_flags(cc: str) -> list[str]:
+    """This machine's SIMD, where the compiler takes the flags: ``-march=native`` (x86-64 and aarch64 gcc/clang)
+    and, on x86-64, 512-bit vectors where the CPU has them (LAC-S: 3.0 against 3.5 us per action here, int8
+    weights 4.2 against 7.0; benchmarks/native_latency.py)."""
+    flags = []
     with tempfile.TemporaryDirectory(prefix="lac-cc-") as d:
         probe = Path(d) / "p.c"
         probe.write_text("int lac_probe(void) { return 0; }\n")
-        ok = subprocess.run([cc, "-march=native", "-c", str(probe), "-o", str(Path(d) / "p.o")],
-                            capture_output=True).returncode == 0
-    return ["-march=native"] if ok else []
+        for flag in ("-march=native", "-mprefer-vector-width=512"):
+            if subprocess.run([cc, *flags, flag, "-Werror", "-c", str(probe), "-o", str(Path(d) / "p.o")],
+                              capture_output=True).returncode == 0:
+                flags.append(flag)
+    return flags
 
 
 def header_of(source: bytes) -> str:
@@ -103,7 +108,7 @@ def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
         raise BackendError(f"{c_path} needs a C compiler to load (none of $CC, cc, gcc, clang is on the PATH); "
                            f"install one (e.g. apt-get install gcc), or build the library elsewhere with "
                            f"lac.native.build and load the .so with its .json beside it")
-    flags = list(BASE_FLAGS) + (_native_flags(cc) if native else [])
+    flags = list(BASE_FLAGS) + (native_flags(cc) if native else [])
     cid = _compiler_id(cc)
     key = hashlib.sha256(source + b"\0" + header + b"\0" + cid.encode() + b"\0" + " ".join(flags).encode()
                          + b"\0" + os.uname().machine.encode()).hexdigest()[:32]
@@ -245,4 +250,4 @@ class NativeBackend(_PerThread):
         return act1
 
 
-__all__ = ["NativeBackend", "build", "cache_dir", "find_compiler", "verify_pair"]
+__all__ = ["BASE_FLAGS", "NativeBackend", "build", "cache_dir", "find_compiler", "native_flags", "verify_pair"]
