@@ -11,8 +11,9 @@ Rows, all on the same observation and machine, medians over blocks of calls take
 - ``C loop``: ``lac_act`` called from C (the native backend's flags, no Python), float32 and int8 weights;
 - ``weights streamed``: one multiply-add pass over as many floats as the weights, from cache, in C (the
   memory floor of a call: every weight is read once);
-- ``native raw`` / ``onnxruntime raw`` / ``litert raw``: the engine on bound buffers with no checks
-  (``runtime.latency``'s runners, as ``lac bench latency`` times them);
+- ``native: ...`` / ``onnxruntime: ...`` / ``litert: ...``: each engine's call with no checks, as ``lac bench
+  latency`` times it (``runtime.latency``'s runners; ONNX Runtime's is the public ``session.run``, slower
+  than the IO binding ``Policy.act`` uses);
 - ``act ...``: ``Policy.act`` with every input check, on each backend.
 """
 
@@ -148,7 +149,8 @@ def main() -> None:
     raw_lite = tflite_runner((run_dir / "policy.tflite").read_bytes(), (obs,))
     x = obs[0]
     x64 = x.astype(np.float64)
-    names = ["native raw", "onnxruntime raw", "litert raw", "act native", "act native int8", "act onnxruntime",
+    names = ["native: lac_act through ctypes on bound buffers", "onnxruntime: session.run",
+             "litert: set_tensor, invoke, get_tensor", "act native", "act native int8", "act onnxruntime",
              "act litert", "act native f64", "act onnxruntime f64", "act litert f64"]
     calls = [raw_native, raw_ort, raw_lite, lambda: native.act(x), lambda: native8.act(x), lambda: ort.act(x),
              lambda: lite.act(x), lambda: native.act(x64), lambda: ort.act(x64), lambda: lite.act(x64)]

@@ -118,11 +118,9 @@ def _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_
 
     builds = []
 
-    def compile_and_run(precision: str, parity: dict | None):
-        """Generate, compile (the flags the native backend uses) and load; the description carries ``parity``."""
-        d = dict(desc, precision=precision)
-        if parity is not None:
-            d["parity"] = parity
+    def compile_and_run(precision: str, figures: dict | None):
+        """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""
+        d = dict(desc, precision=precision, **(figures or {}))
         src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block)
         tmp = work / str(len(builds))
         tmp.mkdir()
@@ -156,10 +154,8 @@ def _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_
                 f"{100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} allowed (max action error "
                 f"{error['max_abs']:.3g}); no file was written")
         parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
-    record = dict(parity)
-    if quantization is not None:
-        record["quantization"] = quantization
-    src, hdr, final = compile_and_run(quantize or "float32", record)
+    figures = {"parity": parity} if quantization is None else {"parity": parity, "quantization": quantization}
+    src, hdr, final = compile_and_run(quantize or "float32", figures)
     # The final source differs from the gated one only in its description string: check it computes the same.
     check = np.abs(final.run(obs[:64]) - (int8_c if quantize else float_c).run(obs[:64])).max()
     if check != 0.0:

@@ -312,8 +312,8 @@ def _run_export_c(args) -> int:
     print(f"{what} vs {par['reference']} on {par['source']}: batch 64 max {par['batch_64']['max_abs']:.2e} "
           f"mean {par['batch_64']['mean_abs']:.2e}; batch 1 max {par['batch_1']['max_abs']:.2e}"
           + (f" (tolerance {par['tolerance']:g})" if par["tolerance"] is not None else ""))
-    if "quantization" in par:
-        g = par["quantization"]["gate"]
+    if "quantization" in meta:
+        g = meta["quantization"]["gate"]
         print(f"success gate over {g['episodes']} episodes (seed {g['seed']}): int8 {100 * g['int8_success']:.1f}% "
               f"vs float {100 * g['float_success']:.1f}% (drop {100 * g['success_drop']:.1f} points, allowed "
               f"{100 * g['max_success_drop']:g})")
@@ -345,7 +345,7 @@ def _run_demo(args) -> int:
 
 def _add_sweep(sub) -> None:
     p = sub.add_parser("sweep", help="run a spec's cross product of runs (local processes or Ray), resumably",
-                       description="Run every cell of SPEC (a TOML file: envs x presets x [grid] overrides x seeds, "
+                       description="Run every cell of SPEC (a TOML file: envs x presets x [grid] overrides x [[variants]] x seeds, "
                                    "[set] fields for all) as an ordinary run directory under the sweep directory. "
                                    "Running it again skips finished runs, resumes interrupted ones from their "
                                    "checkpoints and retries failed ones; one failing run never stops the others.")

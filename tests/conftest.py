@@ -16,6 +16,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "-1")
+# Compiled C actors (lac.load("policy.c")) go to a cache of the session's own, not the user's.
+if "LAC_NATIVE_CACHE" not in os.environ:
+    _native = tempfile.mkdtemp(prefix="lac-tests-native-")
+    atexit.register(shutil.rmtree, _native, True)
+    os.environ["LAC_NATIVE_CACHE"] = _native
 warnings.filterwarnings("ignore")
 
 TINY_DATASET = "puzzle-3x3-play-v0"

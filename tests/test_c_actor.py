@@ -183,7 +183,7 @@ def test_the_c_export_from_an_onnx_file_and_a_wrong_one_is_refused(exported_runs
 
 def test_the_int8_c_actor_records_its_error_and_gate(c_exports):
     meta = c_exports["meta"]["int8"]
-    q = meta["parity"]["quantization"]
+    q = meta["quantization"]
     assert meta["precision"] == "int8" and q["gate"]["episodes"] == 1
     assert q["gate"]["success_drop"] <= q["gate"]["max_success_drop"]
     assert 0.0 < q["action_error"]["max_abs"] < 0.3 and q["float_parity"]["max_abs"] <= 1e-5
@@ -287,3 +287,21 @@ def test_a_tampered_c_actor_or_library_is_refused(c_exports, tmp_path, monkeypat
     assert lac.load(d / "policy.c").backend == "native"  # a damaged cache entry is rebuilt
     record = json.loads((lib.parent / (lib.name + ".json")).read_text())
     assert record["format"] == "lac-native" and record["source_sha256"]
+
+
+def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch):
+    import os
+    import sys
+
+    out = tmp_path / "cli" / "policy.c"
+    monkeypatch.setenv("LAC_NATIVE_CACHE", str(tmp_path / "cache"))
+    env = dict(os.environ)
+    r = subprocess.run([sys.executable, "-m", "lac.cli", "export", str(exported_runs["lac-s"]["run_dir"]), "--format",
+                        "c", "--out", str(out), "--c-block", "16"], capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "parity vs jax" in r.stdout and "(tolerance 1e-05)" in r.stdout and out.with_suffix(".h").exists()
+    assert lac.load(out).metadata["c"]["block"] == 16
+    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", "--policy", str(out), "--episodes", "1"],
+                       capture_output=True, text=True, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "success" in r.stdout
