@@ -52,8 +52,13 @@ def measure(model: bytes, precision: str, block: int, work: Path) -> dict:
     obs = np.random.default_rng(0).normal(size=(1, info["obs_dim"])).astype(np.float32)
     exe = build("cortex-m4", work / "policy.c", obs, work / "m4", opt="-O3")
     _, _, extra = parse_actions(run("cortex-m4", exe), info["act_dim"])
-    return {**size, "stack": extra["stack"], "instructions": extra["instructions"], "macs": info["multiply_adds"],
-            "params": info["parameters"]}
+    return {
+        **size,
+        "stack": extra["stack"],
+        "instructions": extra["instructions"],
+        "macs": info["multiply_adds"],
+        "params": info["parameters"],
+    }
 
 
 def main() -> None:
@@ -65,10 +70,12 @@ def main() -> None:
     need = missing("cortex-m4")
     if need:
         sys.exit(f"the Cortex-M4 target needs: apt-get install {' '.join(need)}")
-    graphs = {"LAC-S [256]x2": reference_onnx(OBS, (256, 256)),
-              "LAC-L [512]x4": reference_onnx(OBS, (512,) * 4),
-              "FQL one-step actor [512]x4 (obs + noise)": reference_onnx(OBS + ACT, (512,) * 4),
-              "flow velocity [512]x4 (obs + x + t)": reference_onnx(OBS + ACT + 1, (512,) * 4)}
+    graphs = {
+        "LAC-S [256]x2": reference_onnx(OBS, (256, 256)),
+        "LAC-L [512]x4": reference_onnx(OBS, (512,) * 4),
+        "FQL one-step actor [512]x4 (obs + noise)": reference_onnx(OBS + ACT, (512,) * 4),
+        "flow velocity [512]x4 (obs + x + t)": reference_onnx(OBS + ACT + 1, (512,) * 4),
+    }
     rows = []
     with tempfile.TemporaryDirectory(prefix="lac-edge-") as d:
         for name, model in graphs.items():
@@ -78,26 +85,37 @@ def main() -> None:
                         continue  # the comparison runs at the Cortex-M's best block
                     r = measure(model, precision, block, Path(d) / f"{len(rows)}")
                     rows.append((name, precision, block, r))
-                    print(f"measured {name} {precision} block {block}: {r['instructions']:.0f} instructions",
-                          file=sys.stderr, flush=True)
+                    print(
+                        f"measured {name} {precision} block {block}: {r['instructions']:.0f} instructions",
+                        file=sys.stderr,
+                        flush=True,
+                    )
     lac_s = next(r for n, p, b, r in rows if n.startswith("LAC-S") and p == "float32" and b == 16)
-    print(f"Cortex-M4F (mps2-an386 under QEMU), arm-none-eabi-gcc -O3; time at {args.clock_mhz:g} MHz and one "
-          f"instruction per cycle (an estimate)\n")
-    print("| actor | weights | block | parameters | flash KiB | static RAM | stack B | fits STM32F405 | "
-          "instructions / action | per multiply-add | ms at %g MHz | vs LAC-S |" % args.clock_mhz)
+    print(
+        f"Cortex-M4F (mps2-an386 under QEMU), arm-none-eabi-gcc -O3; time at {args.clock_mhz:g} MHz and one "
+        f"instruction per cycle (an estimate)\n"
+    )
+    print(
+        "| actor | weights | block | parameters | flash KiB | static RAM | stack B | fits STM32F405 | "
+        "instructions / action | per multiply-add | ms at %g MHz | vs LAC-S |" % args.clock_mhz
+    )
     print("|" + " --- |" * 12)
     for name, precision, block, r in rows:
         fits = r["flash"] <= FLASH and r["ram"] + r["stack"] <= RAM
         ms = r["instructions"] / (args.clock_mhz * 1e3)
-        print(f"| {name} | {precision} | {block} | {r['params']:,} | {r['flash'] / 1024:.1f} | {r['ram']} | "
-              f"{r['stack']} | {'yes' if fits else 'no (flash)'} | {r['instructions']:,.0f} | "
-              f"{r['instructions'] / r['macs']:.2f} | {ms:.2f} | {r['instructions'] / lac_s['instructions']:.1f}x |")
+        print(
+            f"| {name} | {precision} | {block} | {r['params']:,} | {r['flash'] / 1024:.1f} | {r['ram']} | "
+            f"{r['stack']} | {'yes' if fits else 'no (flash)'} | {r['instructions']:,.0f} | "
+            f"{r['instructions'] / r['macs']:.2f} | {ms:.2f} | {r['instructions'] / lac_s['instructions']:.1f}x |"
+        )
         if name.startswith("flow") and precision == "float32":
             ten = 10 * r["instructions"]
-            print(f"| 10-step flow actor (10 x the velocity network) | {precision} | {block} | {r['params']:,} | "
-                  f"{r['flash'] / 1024:.1f} | {r['ram']} | {r['stack']} | {'yes' if fits else 'no (flash)'} | "
-                  f"{ten:,.0f} | {ten / (10 * r['macs']):.2f} | {ten / (args.clock_mhz * 1e3):.2f} | "
-                  f"{ten / lac_s['instructions']:.1f}x |")
+            print(
+                f"| 10-step flow actor (10 x the velocity network) | {precision} | {block} | {r['params']:,} | "
+                f"{r['flash'] / 1024:.1f} | {r['ram']} | {r['stack']} | {'yes' if fits else 'no (flash)'} | "
+                f"{ten:,.0f} | {ten / (10 * r['macs']):.2f} | {ten / (args.clock_mhz * 1e3):.2f} | "
+                f"{ten / lac_s['instructions']:.1f}x |"
+            )
 
 
 if __name__ == "__main__":

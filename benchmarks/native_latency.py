@@ -36,7 +36,10 @@ C_LOOP = r"""
 #include "%(header)s"
 static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
 static float weights_like[%(floats)d];
-static int cmp(const void *a, const void *b) { double x = *(const double *)a, y = *(const double *)b; return (x > y) - (x < y); }
+static int cmp(const void *a, const void *b) {
+    double x = *(const double *)a, y = *(const double *)b;
+    return (x > y) - (x < y);
+}
 #include <stdlib.h>
 int main(void) {
     float obs[LAC_OBS_DIM], act[LAC_ACT_DIM], acc[64] = {0};
@@ -74,8 +77,22 @@ def c_loop(c_path: Path, floats: int, rounds: int = 400) -> tuple[float, float, 
         main.write_text(C_LOOP % {"header": c_path.with_suffix(".h").name, "floats": floats, "rounds": rounds})
         exe = Path(d) / "loop"
         # the native backend's flags (runtime.native), as an executable
-        subprocess.run([cc, "-std=c99", "-O3", "-ffp-contract=fast", *native_flags(cc), "-I", str(c_path.parent),
-                        str(main), str(c_path), "-o", str(exe)], check=True)
+        subprocess.run(
+            [
+                cc,
+                "-std=c99",
+                "-O3",
+                "-ffp-contract=fast",
+                *native_flags(cc),
+                "-I",
+                str(c_path.parent),
+                str(main),
+                str(c_path),
+                "-o",
+                str(exe),
+            ],
+            check=True,
+        )
         med, best, read = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()[:3]
     return float(med), float(best), float(read)
 
@@ -106,9 +123,18 @@ def tiny_run(root: Path) -> Path:
 
     data = root / "data"
     generate("puzzle-3x3-play-v0", data, progress=False, episodes=3, val_episodes=1, episode_steps=120, workers=1)
-    cfg = make_config("tiny", env="puzzle-3x3-play-singletask-task1-v0", data_dir=str(data), steps=30,
-                      eval_episodes=0, log_every=10, checkpoint_every=30, progress=False, batch_size=32,
-                      actor_hidden=(256, 256))
+    cfg = make_config(
+        "tiny",
+        env="puzzle-3x3-play-singletask-task1-v0",
+        data_dir=str(data),
+        steps=30,
+        eval_episodes=0,
+        log_every=10,
+        checkpoint_every=30,
+        progress=False,
+        batch_size=32,
+        actor_hidden=(256, 256),
+    )
     run_dir = root / "lac-s"
     train(cfg, run_dir=run_dir, log=lambda *_: None)
     export_policy(run_dir, "onnx")
@@ -149,26 +175,52 @@ def main() -> None:
     raw_lite = tflite_runner((run_dir / "policy.tflite").read_bytes(), (obs,))
     x = obs[0]
     x64 = x.astype(np.float64)
-    names = ["native: lac_act through ctypes on bound buffers", "onnxruntime: session.run",
-             "litert: set_tensor, invoke, get_tensor", "act native", "act native int8", "act onnxruntime",
-             "act litert", "act native f64", "act onnxruntime f64", "act litert f64"]
-    calls = [raw_native, raw_ort, raw_lite, lambda: native.act(x), lambda: native8.act(x), lambda: ort.act(x),
-             lambda: lite.act(x), lambda: native.act(x64), lambda: ort.act(x64), lambda: lite.act(x64)]
+    names = [
+        "native: lac_act through ctypes on bound buffers",
+        "onnxruntime: session.run",
+        "litert: set_tensor, invoke, get_tensor",
+        "act native",
+        "act native int8",
+        "act onnxruntime",
+        "act litert",
+        "act native f64",
+        "act onnxruntime f64",
+        "act litert f64",
+    ]
+    calls = [
+        raw_native,
+        raw_ort,
+        raw_lite,
+        lambda: native.act(x),
+        lambda: native8.act(x),
+        lambda: ort.act(x),
+        lambda: lite.act(x),
+        lambda: native.act(x64),
+        lambda: ort.act(x64),
+        lambda: lite.act(x64),
+    ]
     us = dict(zip(names, interleaved(calls, args.iters)))
     m = machine_info()
-    print(f"\n{m['cpu']} ({m['cores']} cores), batch 1, one thread; LAC-S ({params} parameters, "
-          f"{4 * params / 1024:.0f} KiB float32)\n")
+    print(
+        f"\n{m['cpu']} ({m['cores']} cores), batch 1, one thread; LAC-S ({params} parameters, "
+        f"{4 * params / 1024:.0f} KiB float32)\n"
+    )
     print("| path | us per action | vs C loop (float32) |")
     print("| --- | --- | --- |")
-    rows = [("C loop, float32 (median; min %.2f)" % best, med), ("C loop, int8 weights (median; min %.2f)" % best8,
-                                                                 med8),
-            ("weights streamed once from cache, in C (the memory floor)", read)]
+    rows = [
+        ("C loop, float32 (median; min %.2f)" % best, med),
+        ("C loop, int8 weights (median; min %.2f)" % best8, med8),
+        ("weights streamed once from cache, in C (the memory floor)", read),
+    ]
     rows += [(n, us[n]) for n in names]
     for name, v in rows:
         print(f"| {name} | {v:.2f} | {v / med:.2f}x |")
-    print(f"\nPolicy.act on native vs LiteRT's act: {us['act native'] / us['act litert']:.2f}x; "
-          f"float64 costs native {us['act native f64'] - us['act native']:+.2f} us, onnxruntime "
-          f"{us['act onnxruntime f64'] - us['act onnxruntime']:+.2f} us, litert {us['act litert f64'] - us['act litert']:+.2f} us")
+    print(
+        f"\nPolicy.act on native vs LiteRT's act: {us['act native'] / us['act litert']:.2f}x; "
+        f"float64 costs native {us['act native f64'] - us['act native']:+.2f} us, onnxruntime "
+        f"{us['act onnxruntime f64'] - us['act onnxruntime']:+.2f} us, "
+        f"litert {us['act litert f64'] - us['act litert']:+.2f} us"
+    )
     if tmp is not None:
         tmp.cleanup()
 

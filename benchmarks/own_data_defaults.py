@@ -5,7 +5,8 @@ noise). Each cell trains the given preset on it and evaluates in Pendulum-v1; th
 final mean return (the last evaluation, 10 episodes) per cell, mean over seeds, against the data's
 own mean return and the noise-free controller's.
 
-    python benchmarks/own_data_defaults.py --preset tiny --steps 3000 --seeds 0 1 --json docs/results/own_data_defaults.json
+    python benchmarks/own_data_defaults.py --preset tiny --steps 3000 --seeds 0 1 \
+        --json docs/results/own_data_defaults.json
 """
 
 from __future__ import annotations
@@ -46,17 +47,32 @@ def main() -> None:
         for alpha in args.alphas:
             finals = []
             for seed in args.seeds:
-                cfg = make_config(args.preset, dataset=str(path), eval_env="Pendulum-v1", steps=args.steps, seed=seed,
-                                  gamma=gamma, alpha=alpha, eval_every=args.steps, eval_episodes=10,
-                                  log_every=max(1, args.steps // 4), checkpoint_every=args.steps, progress=False)
+                cfg = make_config(
+                    args.preset,
+                    dataset=str(path),
+                    eval_env="Pendulum-v1",
+                    steps=args.steps,
+                    seed=seed,
+                    gamma=gamma,
+                    alpha=alpha,
+                    eval_every=args.steps,
+                    eval_episodes=10,
+                    log_every=max(1, args.steps // 4),
+                    checkpoint_every=args.steps,
+                    progress=False,
+                )
                 t0 = time.time()
                 s = train(cfg, run_dir=root / f"g{gamma}-a{alpha}-s{seed}", log=lambda *_: None)
                 finals.append(s["evals"][-1]["return_mean"])
-                print(f"gamma {gamma} alpha {alpha:g} seed {seed}: return {finals[-1]:.1f} ({time.time() - t0:.0f} s)",
-                      flush=True)
+                print(
+                    f"gamma {gamma} alpha {alpha:g} seed {seed}: return {finals[-1]:.1f} ({time.time() - t0:.0f} s)",
+                    flush=True,
+                )
             cells.append({"gamma": gamma, "alpha": alpha, "returns": finals, "mean": float(np.mean(finals))})
-    print(f"\n{args.preset}, {args.steps} steps, seeds {args.seeds}: final mean return (data {data_return:.1f}, "
-          f"controller {ctrl:.1f})")
+    print(
+        f"\n{args.preset}, {args.steps} steps, seeds {args.seeds}: final mean return (data {data_return:.1f}, "
+        f"controller {ctrl:.1f})"
+    )
     print("| gamma | " + " | ".join(f"alpha {a:g}" for a in args.alphas) + " |")
     print("| --- |" + " --- |" * len(args.alphas))
     for gamma in args.gammas:
@@ -65,9 +81,21 @@ def main() -> None:
     best = max(cells, key=lambda c: c["mean"])
     print(f"best: gamma {best['gamma']}, alpha {best['alpha']:g} ({best['mean']:.1f})")
     if args.json:
-        Path(args.json).write_text(json.dumps({"preset": args.preset, "steps": args.steps, "seeds": args.seeds,
-                                               "data_return": data_return, "controller_return": ctrl,
-                                               "cells": cells, "best": best}, indent=2) + "\n")
+        Path(args.json).write_text(
+            json.dumps(
+                {
+                    "preset": args.preset,
+                    "steps": args.steps,
+                    "seeds": args.seeds,
+                    "data_return": data_return,
+                    "controller_return": ctrl,
+                    "cells": cells,
+                    "best": best,
+                },
+                indent=2,
+            )
+            + "\n"
+        )
 
 
 if __name__ == "__main__":

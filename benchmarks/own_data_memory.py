@@ -31,10 +31,17 @@ def write_dataset(root: Path, n: int, npz: bool) -> int:
 
     root.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(0)
-    shapes = {"observations": (n, OBS_DIM), "actions": (n, ACT_DIM), "rewards": (n,), "terminals": (n,),
-              "timeouts": (n,)}
-    arrays = {k: open_memmap(root / f"{k}.npy", "w+", np.bool_ if k in ("terminals", "timeouts") else np.float32, s)
-              for k, s in shapes.items()}
+    shapes = {
+        "observations": (n, OBS_DIM),
+        "actions": (n, ACT_DIM),
+        "rewards": (n,),
+        "terminals": (n,),
+        "timeouts": (n,),
+    }
+    arrays = {
+        k: open_memmap(root / f"{k}.npy", "w+", np.bool_ if k in ("terminals", "timeouts") else np.float32, s)
+        for k, s in shapes.items()
+    }
     chunk = 200_000
     for i in range(0, n, chunk):
         j = min(n, i + chunk)
@@ -113,17 +120,34 @@ def main() -> None:
         for name, path in routes:
             r = child_peak(path, root / f"run-{n}-{path.suffix or 'dir'}")
             extra = r["peak_rss"] - base
-            rows.append({"transitions": n, "route": name, "data_bytes": size, "peak_rss": r["peak_rss"],
-                         "rss_anon_end": r["rss_anon"], "rss_file_end": r["rss_file"],
-                         "over_baseline": extra, "ratio_to_data": extra / size, "target_met": extra <= 1.5 * size})
-            print(f"{n:>10,} steps, {size / 2**20:7.0f} MiB of data, {name:24s}: peak {r['peak_rss'] / 2**20:6.0f} MiB "
-                  f"= baseline + {extra / 2**20:6.0f} MiB = {extra / size:.2f} x data "
-                  f"({'meets' if extra <= 1.5 * size else 'misses'} <= 1.5 x); at the end {r['rss_anon'] / 2**20:.0f} MiB "
-                  f"anonymous + {r['rss_file'] / 2**20:.0f} MiB file-backed (evictable)", flush=True)
+            rows.append(
+                {
+                    "transitions": n,
+                    "route": name,
+                    "data_bytes": size,
+                    "peak_rss": r["peak_rss"],
+                    "rss_anon_end": r["rss_anon"],
+                    "rss_file_end": r["rss_file"],
+                    "over_baseline": extra,
+                    "ratio_to_data": extra / size,
+                    "target_met": extra <= 1.5 * size,
+                }
+            )
+            print(
+                f"{n:>10,} steps, {size / 2**20:7.0f} MiB of data, {name:24s}: peak {r['peak_rss'] / 2**20:6.0f} MiB "
+                f"= baseline + {extra / 2**20:6.0f} MiB = {extra / size:.2f} x data "
+                f"({'meets' if extra <= 1.5 * size else 'misses'} <= 1.5 x); "
+                f"at the end {r['rss_anon'] / 2**20:.0f} MiB "
+                f"anonymous + {r['rss_file'] / 2**20:.0f} MiB file-backed (evictable)",
+                flush=True,
+            )
         cost = sampler_cost(d)
         rows[-1]["sampler"] = cost
-        print(f"{'':10s}  sampler, batch 256, n=4: {cost['mapped_us']:.0f} us on the mapped arrays (page cache warm), "
-              f"{cost['in_ram_us']:.0f} us in RAM ({cost['mapped_us'] / cost['in_ram_us']:.2f}x)", flush=True)
+        print(
+            f"{'':10s}  sampler, batch 256, n=4: {cost['mapped_us']:.0f} us on the mapped arrays (page cache warm), "
+            f"{cost['in_ram_us']:.0f} us in RAM ({cost['mapped_us'] / cost['in_ram_us']:.2f}x)",
+            flush=True,
+        )
     if args.json:
         Path(args.json).write_text(json.dumps({"baseline_peak_rss": base, "rows": rows}, indent=2) + "\n")
 

@@ -109,17 +109,22 @@ def main():
         tls.raw = raw
         lock = threading.Lock()
 
-        def via_tls():
+        def via_tls(tls=tls):
             return tls.raw()
 
-        def with_lock():
+        def with_lock(lock=lock, raw=raw):
             with lock:
                 return raw()
 
-        med = interleaved([public, raw, lambda: policy.act(x32), lambda: policy.act(x64), via_tls, with_lock],
-                          args.iters)
-        print(f"{str(path)[-32:]:32s} {policy.backend:12s} " + " ".join(f"{m:11.2f}" for m in med)
-              + f" {med[2] / med[1]:8.2f}")
+        med = interleaved(
+            [public, raw, lambda p=policy, x=x32: p.act(x), lambda p=policy, x=x64: p.act(x), via_tls, with_lock],
+            args.iters,
+        )
+        print(
+            f"{str(path)[-32:]:32s} {policy.backend:12s} "
+            + " ".join(f"{m:11.2f}" for m in med)
+            + f" {med[2] / med[1]:8.2f}"
+        )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """n-step sampler cost per batch of 256 for two dataset sizes (it should not depend on the size).
 
-    python benchmarks/sampler.py
+python benchmarks/sampler.py
 """
 
 import time
@@ -15,12 +15,17 @@ def synthetic(transitions: int, obs_dim: int = 55, act_dim: int = 5, episode: in
     episodes = transitions // episode
     rows = episodes * (episode + 1)
     valids = np.ones(rows, bool)
-    valids[episode::episode + 1] = False  # final state of each episode
+    valids[episode :: episode + 1] = False  # final state of each episode
     last = np.zeros(rows, bool)
-    last[episode - 1::episode + 1] = True
+    last[episode - 1 :: episode + 1] = True
     return OfflineDataset.from_trajectory_flags(
-        rng.normal(size=(rows, obs_dim)).astype(np.float32), rng.uniform(-1, 1, (rows, act_dim)).astype(np.float32),
-        -rng.integers(0, 10, rows).astype(np.float32), (rng.random(rows) > 0.002).astype(np.float32), valids, last)
+        rng.normal(size=(rows, obs_dim)).astype(np.float32),
+        rng.uniform(-1, 1, (rows, act_dim)).astype(np.float32),
+        -rng.integers(0, 10, rows).astype(np.float32),
+        (rng.random(rows) > 0.002).astype(np.float32),
+        valids,
+        last,
+    )
 
 
 def main():

@@ -1,6 +1,7 @@
 """Update-step throughput against this machine's matmul rate, measured in one process.
 
-Prints, for lac-s, lac-l and td3bc (or any presets, e.g. the families' fql, fql+lac, ...): steps/s of the jitted update (Algorithm 1, batch 256, puzzle-3x3
+Prints, for lac-s, lac-l and td3bc (or any presets, e.g. the families' fql, fql+lac, ...): steps/s of the
+jitted update (Algorithm 1, batch 256, puzzle-3x3
 shapes), the FLOPs per step (XLA's cost analysis of the compiled step, and a count of the dense
 layers' multiply-adds), the GFLOP/s a 256x256x256 float32 matmul reaches here, and the ratio.
 
@@ -8,6 +9,7 @@ layers' multiply-adds), the GFLOP/s a 256x256x256 float32 matmul reaches here, a
 """
 
 import argparse
+import itertools
 import time
 
 import jax
@@ -29,9 +31,13 @@ def dense_flops(cfg) -> float:
     if cfg.critic == "resmlp":
         critic = (OBS + ACT) * w + cfg.critic_blocks * cfg.critic_sublayers * w * w + w * cfg.num_atoms
     else:
-        critic = (OBS + ACT) * w + (cfg.critic_depth - 1) * w * w + w * (cfg.num_atoms if cfg.critic_loss == "categorical" else 1)
+        critic = (
+            (OBS + ACT) * w
+            + (cfg.critic_depth - 1) * w * w
+            + w * (cfg.num_atoms if cfg.critic_loss == "categorical" else 1)
+        )
     dims = [OBS, *cfg.actor_hidden, ACT]
-    actor = sum(a * b for a, b in zip(dims[:-1], dims[1:]))
+    actor = sum(a * b for a, b in itertools.pairwise(dims))
     # target: actor + critic forward; critic loss: forward + backward (input and weight grads);
     # actor loss: actor forward, critic forward, critic backward to the input only, actor backward.
     macs = B * ((actor + critic) + 3 * critic + (actor + critic + critic + 2 * actor))
@@ -39,11 +45,13 @@ def dense_flops(cfg) -> float:
 
 
 def batch(rng):
-    return {"observations": rng.normal(size=(B, OBS)).astype(np.float32),
-            "actions": rng.uniform(-1, 1, (B, ACT)).astype(np.float32),
-            "returns": -rng.uniform(0, 30, B).astype(np.float32),
-            "next_observations": rng.normal(size=(B, OBS)).astype(np.float32),
-            "discounts": np.full(B, 0.98, np.float32)}
+    return {
+        "observations": rng.normal(size=(B, OBS)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (B, ACT)).astype(np.float32),
+        "returns": -rng.uniform(0, 30, B).astype(np.float32),
+        "next_observations": rng.normal(size=(B, OBS)).astype(np.float32),
+        "discounts": np.full(B, 0.98, np.float32),
+    }
 
 
 def time_update(preset: str, steps: int) -> tuple[float, float, float]:
@@ -57,11 +65,11 @@ def time_update(preset: str, steps: int) -> tuple[float, float, float]:
     xla_flops = float(cost.get("flops", float("nan")))
     update = agent.jit_update()
     for _ in range(3):
-        state, info = update(state, b)
+        state, _ = update(state, b)
     jax.block_until_ready(state)
     t = time.perf_counter()
     for _ in range(steps):
-        state, info = update(state, b)
+        state, _ = update(state, b)
     jax.block_until_ready(state)
     return steps / (time.perf_counter() - t), xla_flops, dense_flops(cfg)
 
@@ -80,7 +88,7 @@ def matmul_gflops(reps: int = 200) -> float:
     for _ in range(5):
         t = time.perf_counter()
         jax.block_until_ready(chain(a))
-        best = max(best, reps * 2 * 256 ** 3 / (time.perf_counter() - t) / 1e9)
+        best = max(best, reps * 2 * 256**3 / (time.perf_counter() - t) / 1e9)
     return best
 
 
@@ -92,13 +100,17 @@ def main():
     print(f"jax {jax.__version__} on {jax.devices()[0]}; batch {B}, obs {OBS}, act {ACT}")
     mm = matmul_gflops()
     print(f"matmul 256x256x256 f32: {mm:.1f} GFLOP/s")
-    print(f"{'preset':9s} {'steps/s':>8s} {'ms/step':>8s} {'XLA GFLOP':>10s} {'dense GFLOP':>12s} "
-          f"{'GFLOP/s':>8s} {'ratio':>6s}")
+    print(
+        f"{'preset':9s} {'steps/s':>8s} {'ms/step':>8s} {'XLA GFLOP':>10s} {'dense GFLOP':>12s} "
+        f"{'GFLOP/s':>8s} {'ratio':>6s}"
+    )
     for preset in args.presets.split(","):
         sps, xla, dense = time_update(preset, args.steps)
         rate = (dense if dense == dense else xla) * sps / 1e9  # the dense count where there is one
-        print(f"{preset:9s} {sps:8.2f} {1000 / sps:8.1f} {xla / 1e9:10.3f} {dense / 1e9:12.3f} "
-              f"{rate:8.1f} {rate / mm:6.2f}")
+        print(
+            f"{preset:9s} {sps:8.2f} {1000 / sps:8.1f} {xla / 1e9:10.3f} {dense / 1e9:12.3f} "
+            f"{rate:8.1f} {rate / mm:6.2f}"
+        )
     mm2 = matmul_gflops()
     print(f"matmul again: {mm2:.1f} GFLOP/s (a large change means the machine was busy)")
 

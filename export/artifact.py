@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import jax
 import numpy as np
@@ -36,8 +36,12 @@ class ParityError(ExportError):
 def _space(meta_space: dict | None, dim: int) -> dict:
     if meta_space is None:
         return {"shape": [dim], "dtype": "float32", "low": [-np.inf] * dim, "high": [np.inf] * dim}
-    return {"shape": list(meta_space["shape"]), "dtype": "float32", "low": meta_space["low"],
-            "high": meta_space["high"]}
+    return {
+        "shape": list(meta_space["shape"]),
+        "dtype": "float32",
+        "low": meta_space["low"],
+        "high": meta_space["high"],
+    }
 
 
 def _actor_fn(run, state, act_space: dict) -> Callable:
@@ -92,6 +96,7 @@ def with_input_check(act: Callable) -> Callable:
 
 # ---- converters ------------------------------------------------------------------------------
 
+
 def _inputs(obs_dim: int, noise_shape: tuple, batch) -> tuple[list, list]:
     shapes, names = [(batch, obs_dim)], [INPUT_NAME]
     if noise_shape:
@@ -135,8 +140,9 @@ def with_onnx_metadata(model: bytes, metadata: dict) -> bytes:
     return proto.SerializeToString()
 
 
-def to_tflite_bytes(act: Callable, obs_dim: int, calibration: np.ndarray | None = None,
-                    noise_shape: tuple = ()) -> bytes:
+def to_tflite_bytes(
+    act: Callable, obs_dim: int, calibration: np.ndarray | None = None, noise_shape: tuple = ()
+) -> bytes:
     """A static batch-1 graph (LiteRT resizes it for batches): 8 operators for an MLP, no shape arithmetic.
 
     Float graphs carry the ``input_check`` output; an int8 one does not (quantizing the input first
@@ -177,12 +183,22 @@ def default_artifact_path(run_dir: Path, fmt: str, quantize: str | None = None) 
     return Path(run_dir) / (f"policy.{quantize}.{fmt}" if quantize else f"policy.{fmt}")
 
 
-def _convert(act: Callable, fmt: str, obs_dim: int, opset: int, calibration: np.ndarray | None = None,
-             float_model: bytes | None = None, noise_shape: tuple = ()) -> tuple[bytes, Callable]:
+def _convert(
+    act: Callable,
+    fmt: str,
+    obs_dim: int,
+    opset: int,
+    calibration: np.ndarray | None = None,
+    float_model: bytes | None = None,
+    noise_shape: tuple = (),
+) -> tuple[bytes, Callable]:
     """Model bytes and a batch runner; int8 when ``calibration`` is given (ONNX quantizes ``float_model``)."""
     if fmt == "onnx":
-        model = to_onnx_bytes(act, obs_dim, opset, noise_shape) if calibration is None else \
-            onnx_int8(float_model, calibration, INPUT_NAME)
+        model = (
+            to_onnx_bytes(act, obs_dim, opset, noise_shape)
+            if calibration is None
+            else onnx_int8(float_model, calibration, INPUT_NAME)
+        )
         return model, _onnx_runner(model)
     model = to_tflite_bytes(act, obs_dim, calibration, noise_shape)
     return model, _tflite_runner(model)
@@ -196,30 +212,42 @@ def calibration_observations(dataset_obs, low: np.ndarray, high: np.ndarray) -> 
     return parity_observations(dataset_obs, low, high, n=1024, seed=1)
 
 
-def _success_gate(float_run: Callable, int8_run: Callable, env_id: str, episodes: int, seed: int,
-                  max_drop: float, progress: bool) -> dict:
+def _success_gate(
+    float_run: Callable, int8_run: Callable, env_id: str, episodes: int, seed: int, max_drop: float, progress: bool
+) -> dict:
     """Success of the float and the int8 artifact over the same ``episodes`` seeded episodes."""
     from lac.evaluate import make_env
 
     env = make_env(env_id)
     out = {"episodes": int(episodes), "seed": int(seed), "max_success_drop": float(max_drop)}
     for name, run in (("float", float_run), ("int8", int8_run)):
-        res = _evaluate(lambda o: run(o[None])[0], env, episodes, seed=seed, progress=progress)
+        res = _evaluate(lambda o, run=run: run(o[None])[0], env, episodes, seed=seed, progress=progress)
         out[f"{name}_success"] = res["success"]
         out[f"{name}_return_mean"] = res["return_mean"]
     env.close()
     if out["float_success"] is None:
-        raise ExportError(f"{env_id} reports no success (info['success'] or info['is_success']), which the int8 "
-                          f"gate compares; export this run in float32")
+        raise ExportError(
+            f"{env_id} reports no success (info['success'] or info['is_success']), which the int8 "
+            f"gate compares; export this run in float32"
+        )
     out["success_drop"] = out["float_success"] - out["int8_success"]
     return out
 
 
-def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None = None, opset: int = 20,
-                  checkpoint_file: str | Path | None = None, tolerance: float | None = None,
-                  parity_n: int = 1000, quantize: str | None = None,
-                  max_success_drop: float = DEFAULT_MAX_SUCCESS_DROP, gate_episodes: int = DEFAULT_GATE_EPISODES,
-                  gate_seed: int = 0, progress: bool = False) -> tuple[Path, dict]:
+def export_policy(
+    run_dir: str | Path,
+    fmt: str = "onnx",
+    out: str | Path | None = None,
+    opset: int = 20,
+    checkpoint_file: str | Path | None = None,
+    tolerance: float | None = None,
+    parity_n: int = 1000,
+    quantize: str | None = None,
+    max_success_drop: float = DEFAULT_MAX_SUCCESS_DROP,
+    gate_episodes: int = DEFAULT_GATE_EPISODES,
+    gate_seed: int = 0,
+    progress: bool = False,
+) -> tuple[Path, dict]:
     """Export the actor of ``run_dir``'s latest (or given) checkpoint; return ``(path, metadata)``.
 
     Float artifacts must match the JAX actor within ``tolerance`` (the parity gate). With
@@ -247,8 +275,10 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
     act_space = _space(trained.get("action_space"), act_dim)
     obs_space = _space(trained.get("observation_space"), obs_dim)
     if not (np.all(np.isfinite(act_space["low"])) and np.all(np.isfinite(act_space["high"]))):
-        raise ExportError(f"the action space [{act_space['low']}, {act_space['high']}] is unbounded; the actor's "
-                          f"tanh output maps onto a bounded Box only")
+        raise ExportError(
+            f"the action space [{act_space['low']}, {act_space['high']}] is unbounded; the actor's "
+            f"tanh output maps onto a bounded Box only"
+        )
     family = run.agent.family
     noise_shape = tuple(family.noise_shape())
     if quantize and noise_shape:
@@ -282,11 +312,15 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
             f"{fmt} export of {run_dir} failed parity: max |exported - JAX| = {parity['max_abs']:.3g} > {tol:g} "
             f"(batch 64: max {parity['batch_64']['max_abs']:.3g}, mean {parity['batch_64']['mean_abs']:.3g}; "
             f"batch 1: max {parity['batch_1']['max_abs']:.3g}, mean {parity['batch_1']['mean_abs']:.3g})"
-            + ("" if sel is None else
-               f"; candidates max {sel['candidates_max_abs']:.3g}, scores max {sel['scores_max_abs']:.3g} "
-               f"(scale {sel['scores_scale']:.3g}), {sel['unexplained_flips']} of {sel['flips']} differing actions "
-               f"not a near-tie of scores")
-            + "; no artifact was written")
+            + (
+                ""
+                if sel is None
+                else f"; candidates max {sel['candidates_max_abs']:.3g}, scores max {sel['scores_max_abs']:.3g} "
+                f"(scale {sel['scores_scale']:.3g}), {sel['unexplained_flips']} of {sel['flips']} differing actions "
+                f"not a near-tie of scores"
+            )
+            + "; no artifact was written"
+        )
     quantization = None
     if quantize:
         calib, calib_source = calibration_observations(dataset_obs, low, high)
@@ -296,10 +330,17 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
         convert_s += time.time() - t0
         error = measure(ref, runner, obs)
         error.update(source=source)
-        gate = _success_gate(float_runner, runner, meta_run["env_id"], gate_episodes, gate_seed,
-                             max_success_drop, progress)
-        quantization = {"scheme": "int8", "recipe": _INT8_RECIPE[fmt], "calibration": calib_source,
-                        "float_parity": parity, "action_error": error, "gate": gate}
+        gate = _success_gate(
+            float_runner, runner, meta_run["env_id"], gate_episodes, gate_seed, max_success_drop, progress
+        )
+        quantization = {
+            "scheme": "int8",
+            "recipe": _INT8_RECIPE[fmt],
+            "calibration": calib_source,
+            "float_parity": parity,
+            "action_error": error,
+            "gate": gate,
+        }
         if gate["success_drop"] > max_success_drop:
             raise QuantizationGateError(
                 f"int8 {fmt} export of {run_dir} refused: success {100 * gate['int8_success']:.1f}% against "
@@ -307,7 +348,8 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
                 f"{gate_seed}), a drop of {100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} "
                 f"allowed (max |int8 - JAX| action error {error['max_abs']:.3g}, "
                 f"mean {error['batch_64']['mean_abs']:.3g}); "
-                f"no artifact was written. Export float32, or allow more with --max-success-drop")
+                f"no artifact was written. Export float32, or allow more with --max-success-drop"
+            )
         parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
     metadata = {
         "format": FORMAT,
@@ -320,9 +362,14 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
         "actor_hidden": list(run.cfg.actor_hidden),
         "family": family.name,
         "steps_at_inference": int(family.steps_at_inference),
-        "noise": {"input_name": NOISE_NAME, "shape": list(noise_shape), "distribution": "standard normal",
-                  "generator": "numpy.random.default_rng(seed).standard_normal(dtype=float32)"}
-        if noise_shape else None,
+        "noise": {
+            "input_name": NOISE_NAME,
+            "shape": list(noise_shape),
+            "distribution": "standard normal",
+            "generator": "numpy.random.default_rng(seed).standard_normal(dtype=float32)",
+        }
+        if noise_shape
+        else None,
         "critic_in_graph": bool(family.critic_at_inference),
         "training_step": int(step),
         "checkpoint": ckpt_path.name,
@@ -354,7 +401,7 @@ def export_policy(run_dir: str | Path, fmt: str = "onnx", out: str | Path | None
 
 _INT8_RECIPE = {
     "onnx": "onnxruntime.quantization.quantize_static: QDQ, uint8 activations, per-channel int8 weights, "
-            "Gemm/MatMul only, MinMax calibration",
+    "Gemm/MatMul only, MinMax calibration",
     "tflite": "TFLite converter full-integer (TFLITE_BUILTINS_INT8), float32 input/output, representative "
-              "dataset of single observations",
+    "dataset of single observations",
 }

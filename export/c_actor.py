@@ -43,7 +43,13 @@ DEFAULT_BLOCK = 64  # output channels per packed block (measured in benchmarks/n
 # coefficients were fitted here by weighted linear least squares on Chebyshev nodes (float64); in
 # float32 arithmetic the result is within TANH_MAX_ABS_ERROR of tanh (tests/test_c_actor.py measures it).
 TANH_CLAMP = 9.0
-TANH_P = (0.9999999378269278, 0.13376662243404155, 0.0034905583544488647, 2.0531979073100057e-05, 1.3257990342284992e-08)
+TANH_P = (
+    0.9999999378269278,
+    0.13376662243404155,
+    0.0034905583544488647,
+    2.0531979073100057e-05,
+    1.3257990342284992e-08,
+)
 TANH_Q = (1.0, 0.4670996733188177, 0.025857460617486675, 0.00032776577063287185, 7.734862588137117e-07)
 TANH_MAX_ABS_ERROR = 5e-7
 GELU_K = 0.7978845608028654  # sqrt(2 / pi)
@@ -53,11 +59,11 @@ class CExportError(UserError):
     """A graph the C generator cannot convert (the message names the operator or the reason)."""
 
 
-SUPPORTED_OPS = ("Gemm", "MatMul", "Gelu", "Tanh", "Relu", "Clip", "Add", "Sub", "Mul", "Div", "Identity",
-                 "Concat")
+SUPPORTED_OPS = ("Gemm", "MatMul", "Gelu", "Tanh", "Relu", "Clip", "Add", "Sub", "Mul", "Div", "Identity", "Concat")
 
 
 # ---- the graph, read -------------------------------------------------------------------------
+
 
 @dataclasses.dataclass
 class _Op:
@@ -137,13 +143,17 @@ def _row_const(c: np.ndarray, n: int, what: str) -> np.ndarray:
 def _convert_node(n, consts: dict, width: dict) -> _Op:
     t, ins, out = n.op_type, list(n.input), n.output[0]
     if t not in SUPPORTED_OPS:
-        raise CExportError(f"operator {t} (node {n.name or out!r}) is not one the C generator knows; it converts "
-                           f"{', '.join(SUPPORTED_OPS)}: the deterministic family's graphs")
+        raise CExportError(
+            f"operator {t} (node {n.name or out!r}) is not one the C generator knows; it converts "
+            f"{', '.join(SUPPORTED_OPS)}: the deterministic family's graphs"
+        )
 
     def row(name):
         if name not in width:
-            raise CExportError(f"{t} node {n.name or out!r} reads {name!r}, which is neither a graph input nor an "
-                               f"earlier row operation's output")
+            raise CExportError(
+                f"{t} node {n.name or out!r} reads {name!r}, which is neither a graph input nor an "
+                f"earlier row operation's output"
+            )
         return width[name]
 
     if t in ("Gemm", "MatMul"):
@@ -172,8 +182,10 @@ def _convert_node(n, consts: dict, width: dict) -> _Op:
         return _Op("dense", out, [x], weight=w, bias=bias)
     if t == "Gelu":
         if _attr(n, "approximate", "none") != "tanh":
-            raise CExportError(f"Gelu node {n.name or out!r} with approximate={_attr(n, 'approximate', 'none')!r}: "
-                               f"the C generator converts the tanh approximation (flax's default) only")
+            raise CExportError(
+                f"Gelu node {n.name or out!r} with approximate={_attr(n, 'approximate', 'none')!r}: "
+                f"the C generator converts the tanh approximation (flax's default) only"
+            )
         width[out] = row(ins[0])
         return _Op("gelu", out, [ins[0]])
     if t in ("Tanh", "Relu", "Identity"):
@@ -196,14 +208,23 @@ def _convert_node(n, consts: dict, width: dict) -> _Op:
     elif b in width and a in consts:
         x, c, first = b, consts[a], True
     else:
-        raise CExportError(f"{t} node {n.name or out!r} combines {a!r} and {b!r}; the C generator converts "
-                           f"an elementwise {t} of a row and a constant only")
+        raise CExportError(
+            f"{t} node {n.name or out!r} combines {a!r} and {b!r}; the C generator converts "
+            f"an elementwise {t} of a row and a constant only"
+        )
     width[out] = width[x]
-    return _Op("binary", out, [x], const=_row_const(c, width[x], f"{t} node {n.name or out!r}"),
-               op={"Add": "+", "Sub": "-", "Mul": "*", "Div": "/"}[t], const_first=first)
+    return _Op(
+        "binary",
+        out,
+        [x],
+        const=_row_const(c, width[x], f"{t} node {n.name or out!r}"),
+        op={"Add": "+", "Sub": "-", "Mul": "*", "Div": "/"}[t],
+        const_first=first,
+    )
 
 
 # ---- C text ----------------------------------------------------------------------------------
+
 
 def _f(v) -> str:
     """A float32 literal that parses back to exactly ``v``."""
@@ -225,7 +246,7 @@ def _array(ctype: str, name: str, values, per_line: int = 8) -> str:
         items = [_f(v) for v in flat]
     else:
         items = [str(int(v)) for v in flat]
-    lines = [", ".join(items[i:i + per_line]) for i in range(0, len(items), per_line)]
+    lines = [", ".join(items[i : i + per_line]) for i in range(0, len(items), per_line)]
     return f"static const {ctype} {name}[{len(flat)}] = {{\n    " + ",\n    ".join(lines) + "\n};\n"
 
 
@@ -307,8 +328,9 @@ class _Buffers:
             self.free.append(self.of.pop(tensor))
 
 
-def generate(model: bytes, header_name: str, description: dict, precision: str = "float32",
-             block: int = DEFAULT_BLOCK) -> tuple[str, str, dict]:
+def generate(
+    model: bytes, header_name: str, description: dict, precision: str = "float32", block: int = DEFAULT_BLOCK
+) -> tuple[str, str, dict]:
     """``(c_source, header, info)`` for the ONNX ``model``; ``info`` has the parameter and multiply-add counts.
 
     ``description`` (the artifact's metadata, JSON-able) is embedded as ``lac_description()``; the
@@ -337,8 +359,11 @@ def generate(model: bytes, header_name: str, description: dict, precision: str =
     for k, op in enumerate(ops):
         srcs = [ptr[i] for i in op.ins]
         n = width[op.out]
-        in_place = op.kind in ("gelu", "tanh", "relu", "clip", "binary", "copy") and op.ins[0] in bufs.of \
+        in_place = (
+            op.kind in ("gelu", "tanh", "relu", "clip", "binary", "copy")
+            and op.ins[0] in bufs.of
             and last.get(op.ins[0]) == k
+        )
         if in_place:  # elementwise over a tensor that dies here: write over it
             dst = bufs.of.pop(op.ins[0])
             bufs.of[op.out] = dst
@@ -421,18 +446,25 @@ def generate(model: bytes, header_name: str, description: dict, precision: str =
     extra_batch = "".join(f", const float *in{k + 1}" for k in range(len(extra)))
     extra_call = "".join(f", in{k + 1} + r * {width[name]}" for k, name in enumerate(extra))
     desc = dict(description)
-    desc["c"] = {"generator_version": GENERATOR_VERSION, "precision": precision, "block": int(block),
-                 "obs_dim": int(obs_dim), "act_dim": int(act_dim),
-                 "parameters": int(params), "multiply_adds": int(macs), "header": header_name,
-                 "extra_inputs": {name: width[name] for name in extra},
-                 "tanh": {"clamp": TANH_CLAMP, "max_abs_error": TANH_MAX_ABS_ERROR}}
+    desc["c"] = {
+        "generator_version": GENERATOR_VERSION,
+        "precision": precision,
+        "block": int(block),
+        "obs_dim": int(obs_dim),
+        "act_dim": int(act_dim),
+        "parameters": int(params),
+        "multiply_adds": int(macs),
+        "header": header_name,
+        "extra_inputs": {name: width[name] for name in extra},
+        "tanh": {"clamp": TANH_CLAMP, "max_abs_error": TANH_MAX_ABS_ERROR},
+    }
     space = lambda s: json.dumps(s, separators=(",", ":"))  # noqa: E731
     header = f"""\
 /* LAC policy actor: generated by lac export --format c (generator {GENERATOR_VERSION}); do not edit.
- * env {desc.get('env_id')}, preset {desc.get('preset')}, step {desc.get('training_step')}, {precision} weights.
- * Source artifact sha256: {desc.get('source_sha256', 'unknown')}
- * Observation space: {space(desc.get('observation_space'))}
- * Action space: {space(desc.get('action_space'))}
+ * env {desc.get("env_id")}, preset {desc.get("preset")}, step {desc.get("training_step")}, {precision} weights.
+ * Source artifact sha256: {desc.get("source_sha256", "unknown")}
+ * Observation space: {space(desc.get("observation_space"))}
+ * Action space: {space(desc.get("action_space"))}
  * C99, no heap, no global mutable state, no library calls: safe from any number of threads. */
 #ifndef {guard}
 #define {guard}
@@ -440,7 +472,7 @@ def generate(model: bytes, header_name: str, description: dict, precision: str =
 #define LAC_OBS_DIM {obs_dim}
 #define LAC_ACT_DIM {act_dim}
 #define LAC_GENERATOR_VERSION "{GENERATOR_VERSION}"
-#define LAC_SOURCE_SHA256 "{desc.get('source_sha256', '')}"
+#define LAC_SOURCE_SHA256 "{desc.get("source_sha256", "")}"
 #define LAC_PRECISION "{precision}"
 
 #ifdef __cplusplus
@@ -466,8 +498,18 @@ const char *lac_description(void);
     desc["c"]["header_sha256"] = hashlib.sha256(header.encode()).hexdigest()
     description_text = json.dumps(desc, sort_keys=True, default=_json_default)
     buffers = "".join(f"    float b{i}[{widest}];\n" for i in range(bufs.count))
-    prelude = _PRELUDE % {"clamp": TANH_CLAMP, "clampf": _f(TANH_CLAMP), "err": f"{TANH_MAX_ABS_ERROR:g}",
-                          "p": _horner(TANH_P), "q": _horner(TANH_Q), "k": _f(GELU_K)}
+    prelude = _PRELUDE % {
+        "clamp": TANH_CLAMP,
+        "clampf": _f(TANH_CLAMP),
+        "err": f"{TANH_MAX_ABS_ERROR:g}",
+        "p": _horner(TANH_P),
+        "q": _horner(TANH_Q),
+        "k": _f(GELU_K),
+    }
+    refuse = " || ".join(
+        [f"lac_nonfinite(obs, {obs_dim})"]
+        + [f"lac_nonfinite(in{k + 1}, {width[name]})" for k, name in enumerate(extra)]
+    )
     source = f"""\
 /* LAC policy actor: generated by lac export --format c (generator {GENERATOR_VERSION}); do not edit.
  * {params} parameters, {macs} multiply-adds per action, {precision} weights in blocks of {block} outputs.
@@ -476,7 +518,7 @@ const char *lac_description(void);
 #include "{header_name}"
 
 {prelude}
-{''.join(arrays)}
+{"".join(arrays)}
 static const char lac_description_text[] = {_c_string(description_text)};
 
 const char *lac_description(void) {{
@@ -485,7 +527,7 @@ const char *lac_description(void) {{
 
 int lac_act(const float *obs, float *action{extra_args}) {{
 {buffers}    int i, j, o;
-    if (lac_nonfinite(obs, {obs_dim}){''.join(f' || lac_nonfinite(in{k + 1}, {width[name]})' for k, name in enumerate(extra))}) {{
+    if ({refuse}) {{
         lac_bits nan;
         nan.u = 0x7fc00000u;
         for (j = 0; j < {act_dim}; ++j) action[j] = nan.f;
@@ -493,7 +535,7 @@ int lac_act(const float *obs, float *action{extra_args}) {{
     }}
     (void)i;
     (void)o;
-{''.join(body)}    return 0;
+{"".join(body)}    return 0;
 }}
 
 long lac_act_batch(const float *obs, float *action, long n{extra_batch}) {{
@@ -503,8 +545,14 @@ long lac_act_batch(const float *obs, float *action, long n{extra_batch}) {{
 }}
 """
     source = seal_c(source)
-    info = {"parameters": int(params), "multiply_adds": int(macs), "obs_dim": obs_dim, "act_dim": act_dim,
-            "extra_inputs": {name: width[name] for name in extra}, "description": desc}
+    info = {
+        "parameters": int(params),
+        "multiply_adds": int(macs),
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "extra_inputs": {name: width[name] for name in extra},
+        "description": desc,
+    }
     return source, header, info
 
 
@@ -527,7 +575,7 @@ def _json_default(o):
 def _c_string(text: str, width: int = 100) -> str:
     """A C string literal (split into adjacent literals) holding ``text`` exactly."""
     esc = text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-    parts = [esc[i:i + width] for i in range(0, len(esc), width)] or [""]
+    parts = [esc[i : i + width] for i in range(0, len(esc), width)] or [""]
     # never split inside an escape sequence
     fixed, carry = [], ""
     for p in parts:
@@ -541,5 +589,13 @@ def _c_string(text: str, width: int = 100) -> str:
     return "\n    ".join(f'"{p}"' for p in fixed)
 
 
-__all__ = ["CExportError", "DEFAULT_BLOCK", "GENERATOR_VERSION", "SUPPORTED_OPS", "TANH_MAX_ABS_ERROR", "generate",
-           "quantize_per_channel", "read_graph"]
+__all__ = [
+    "DEFAULT_BLOCK",
+    "GENERATOR_VERSION",
+    "SUPPORTED_OPS",
+    "TANH_MAX_ABS_ERROR",
+    "CExportError",
+    "generate",
+    "quantize_per_channel",
+    "read_graph",
+]

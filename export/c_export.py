@@ -49,8 +49,10 @@ def _source(source: Path, checkpoint_file, opset: int, parity_n: int):
         if not meta or meta.get("format") != "lac-policy":
             raise CExportError(f"{source} is not a LAC ONNX policy (no lac_policy description)")
         if meta.get("precision", "float32") != "float32":
-            raise CExportError(f"{source} is a {meta['precision']} artifact; the C generator starts from a float32 "
-                               f"graph (quantize with --quantize int8 on the C export instead)")
+            raise CExportError(
+                f"{source} is a {meta['precision']} artifact; the C generator starts from a float32 "
+                f"graph (quantize with --quantize int8 on the C export instead)"
+            )
         low = np.asarray(meta["observation_space"]["low"], float)
         high = np.asarray(meta["observation_space"]["high"], float)
         obs, how = draw(None, low, high, n=parity_n)
@@ -61,8 +63,9 @@ def _source(source: Path, checkpoint_file, opset: int, parity_n: int):
     from lac.train import restore
 
     with tempfile.TemporaryDirectory(prefix="lac-c-export-") as d:
-        onnx_path, meta = export_policy(source, "onnx", out=Path(d) / "policy.onnx", opset=opset,
-                                        checkpoint_file=checkpoint_file, parity_n=parity_n)
+        onnx_path, meta = export_policy(
+            source, "onnx", out=Path(d) / "policy.onnx", opset=opset, checkpoint_file=checkpoint_file, parity_n=parity_n
+        )
         model = onnx_path.read_bytes()
     run, state, _, _ = restore(source, checkpoint_file, make_env=False)
     reference = jax.jit(_actor_fn(run, state, meta["action_space"]))
@@ -76,10 +79,20 @@ def _source(source: Path, checkpoint_file, opset: int, parity_n: int):
     return model, meta, (lambda x: np.asarray(reference(x))), obs, how, "jax", source
 
 
-def export_c(source, out=None, quantize: str | None = None, checkpoint_file=None, opset: int = 20,
-             parity_n: int = 1000, block: int = DEFAULT_BLOCK, tolerance: float | None = None,
-             max_success_drop: float = 0.05, gate_episodes: int = 50, gate_seed: int = 0,
-             progress: bool = False) -> tuple[Path, dict]:
+def export_c(
+    source,
+    out=None,
+    quantize: str | None = None,
+    checkpoint_file=None,
+    opset: int = 20,
+    parity_n: int = 1000,
+    block: int = DEFAULT_BLOCK,
+    tolerance: float | None = None,
+    max_success_drop: float = 0.05,
+    gate_episodes: int = 50,
+    gate_seed: int = 0,
+    progress: bool = False,
+) -> tuple[Path, dict]:
     """Write ``policy.c`` and ``policy.h`` (``policy.int8.*`` for int8) for a run directory or a ``.onnx`` file.
 
     Refused (nothing written) past ``tolerance`` (1e-5) against the reference for float32, or past
@@ -94,25 +107,71 @@ def export_c(source, out=None, quantize: str | None = None, checkpoint_file=None
     if not source.exists():
         raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
     if find_compiler() is None:
-        raise ExportError("the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
-                          "or clang; $CC): e.g. apt-get install gcc")
+        raise ExportError(
+            "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
+            "or clang; $CC): e.g. apt-get install gcc"
+        )
     model, meta, reference, obs, how, ref_name, run_dir = _source(source, checkpoint_file, opset, parity_n)
     if meta.get("noise"):
-        raise CExportError(f"{meta.get('family')} artifacts take noise as a second input; the C export converts "
-                           f"the deterministic family's actors")
+        raise CExportError(
+            f"{meta.get('family')} artifacts take noise as a second input; the C export converts "
+            f"the deterministic family's actors"
+        )
     base = run_dir if run_dir is not None else source.parent
     c_path, h_path = c_paths(Path(out) if out is not None else default_c_path(base, quantize))
-    desc = {k: v for k, v in meta.items() if k not in ("parity", "quantization", "opset", "conversion_seconds",
-                                                       "input_check_output", "description_sha256")}
+    desc = {
+        k: v
+        for k, v in meta.items()
+        if k
+        not in ("parity", "quantization", "opset", "conversion_seconds", "input_check_output", "description_sha256")
+    }
     desc.update(artifact="c", source_artifact="onnx", source_sha256=sha256_bytes(model))
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="lac-c-gate-") as work:
-        return _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_path, h_path, quantize,
-                               block, tolerance, max_success_drop, gate_episodes, gate_seed, progress, Path(work), t0)
+        return _gate_and_write(
+            model,
+            desc,
+            reference,
+            obs,
+            how,
+            ref_name,
+            meta,
+            source,
+            c_path,
+            h_path,
+            quantize,
+            block,
+            tolerance,
+            max_success_drop,
+            gate_episodes,
+            gate_seed,
+            progress,
+            Path(work),
+            t0,
+        )
 
 
-def _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_path, h_path, quantize, block,
-                    tolerance, max_success_drop, gate_episodes, gate_seed, progress, work: Path, t0: float):
+def _gate_and_write(
+    model,
+    desc,
+    reference,
+    obs,
+    how,
+    ref_name,
+    meta,
+    source,
+    c_path,
+    h_path,
+    quantize,
+    block,
+    tolerance,
+    max_success_drop,
+    gate_episodes,
+    gate_seed,
+    progress,
+    work: Path,
+    t0: float,
+):
     from export.artifact import ExportError, ParityError, QuantizationGateError, _success_gate
     from runtime.native import NativeBackend, build
 
@@ -135,24 +194,32 @@ def _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_
     parity = measure(reference, float_c.run, obs)
     parity.update(tolerance=tol, source=how, reference=ref_name)
     if not parity["max_abs"] <= tol:
-        raise ParityError(f"C export of {source} failed parity: max |C - {ref_name}| = {parity['max_abs']:.3g} > "
-                          f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written")
+        raise ParityError(
+            f"C export of {source} failed parity: max |C - {ref_name}| = {parity['max_abs']:.3g} > "
+            f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written"
+        )
     quantization = None
     if quantize:
         _, _, int8_c = compile_and_run("int8", None)
         error = measure(reference, int8_c.run, obs)
         error.update(source=how, reference=ref_name)
-        gate = _success_gate(float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop,
-                             progress)
-        quantization = {"scheme": "int8", "recipe": "per-output-channel symmetric int8 weights (max|w|/127), "
-                        "float32 activations and accumulation", "float_parity": parity, "action_error": error,
-                        "gate": gate}
+        gate = _success_gate(
+            float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop, progress
+        )
+        quantization = {
+            "scheme": "int8",
+            "recipe": "per-output-channel symmetric int8 weights (max|w|/127), float32 activations and accumulation",
+            "float_parity": parity,
+            "action_error": error,
+            "gate": gate,
+        }
         if gate["success_drop"] > max_success_drop:
             raise QuantizationGateError(
                 f"int8 C export of {source} refused: success {100 * gate['int8_success']:.1f}% against "
                 f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes, a drop of "
                 f"{100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} allowed (max action error "
-                f"{error['max_abs']:.3g}); no file was written")
+                f"{error['max_abs']:.3g}); no file was written"
+            )
         parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
     figures = {"parity": parity} if quantization is None else {"parity": parity, "quantization": quantization}
     src, hdr, final = compile_and_run(quantize or "float32", figures)
@@ -164,8 +231,12 @@ def _gate_and_write(model, desc, reference, obs, how, ref_name, meta, source, c_
     atomic_write_text(h_path, hdr)
     atomic_write_text(c_path, src)
     meta_out = dict(final.metadata)
-    meta_out["c_files"] = {"source": str(c_path), "header": str(h_path), "source_bytes": len(src.encode()),
-                           "seconds": round(time.time() - t0, 2)}
+    meta_out["c_files"] = {
+        "source": str(c_path),
+        "header": str(h_path),
+        "source_bytes": len(src.encode()),
+        "seconds": round(time.time() - t0, 2),
+    }
     return c_path, meta_out
 
 

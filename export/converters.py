@@ -7,17 +7,22 @@ from __future__ import annotations
 
 import contextlib
 import tempfile
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Callable, Iterator, Sequence
 
 import numpy as np
 
 from lac.errors import UserError
 
 
-def onnx_from_jax(fn: Callable, input_shapes: Sequence[tuple], input_names: Sequence[str],
-                  output_name: str | Sequence[str] = "action", opset: int = 20,
-                  model_name: str = "lac_actor") -> bytes:
+def onnx_from_jax(
+    fn: Callable,
+    input_shapes: Sequence[tuple],
+    input_names: Sequence[str],
+    output_name: str | Sequence[str] = "action",
+    opset: int = 20,
+    model_name: str = "lac_actor",
+) -> bytes:
     """float32 ONNX; a string in a shape (e.g. ``("B", 55)``) is a dynamic axis.
 
     Opset 20 has a Gelu operator: each tanh-GELU is one node instead of nine elementwise ones
@@ -26,8 +31,9 @@ def onnx_from_jax(fn: Callable, input_shapes: Sequence[tuple], input_names: Sequ
     from jax2onnx import to_onnx
 
     names = [output_name] if isinstance(output_name, str) else list(output_name)
-    model = to_onnx(fn, list(input_shapes), model_name=model_name, opset=opset,
-                    input_names=list(input_names), output_names=names)
+    model = to_onnx(
+        fn, list(input_shapes), model_name=model_name, opset=opset, input_names=list(input_names), output_names=names
+    )
     return model.SerializeToString()
 
 
@@ -63,8 +69,9 @@ def saved_model_from_jax(fn: Callable, input_shapes: Sequence[tuple], input_name
         yield d
 
 
-def tflite_from_jax(fn: Callable, input_shapes: Sequence[tuple], input_names: Sequence[str],
-                    calibration: np.ndarray | None = None) -> bytes:
+def tflite_from_jax(
+    fn: Callable, input_shapes: Sequence[tuple], input_names: Sequence[str], calibration: np.ndarray | None = None
+) -> bytes:
     """TFLite bytes of ``fn``: float32, or full-integer int8 with float32 input/output when ``calibration``
     (observations, one row per representative sample) is given.
 
@@ -78,7 +85,7 @@ def tflite_from_jax(fn: Callable, input_shapes: Sequence[tuple], input_names: Se
             calib = np.ascontiguousarray(calibration, np.float32)
             conv.optimizations = [tf.lite.Optimize.DEFAULT]
             # One sample per call: a static [1, obs_dim] model takes no other batch.
-            conv.representative_dataset = lambda: ([calib[i:i + 1]] for i in range(len(calib)))
+            conv.representative_dataset = lambda: ([calib[i : i + 1]] for i in range(len(calib)))
             conv.target_spec.supported_ops = [tf.lite.OpsSet.TFLITE_BUILTINS_INT8]
         return conv.convert()
 
@@ -107,14 +114,19 @@ def onnx_int8(model: bytes, calibration: np.ndarray, input_name: str, batch: int
     here). No pre-processing: jax2onnx's graph already carries the shapes it needs.
     """
     import onnx
-    from onnxruntime.quantization import (CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType,
-                                          quantize_static)
+    from onnxruntime.quantization import (
+        CalibrationDataReader,
+        CalibrationMethod,
+        QuantFormat,
+        QuantType,
+        quantize_static,
+    )
 
     calib = np.ascontiguousarray(calibration, np.float32)
 
     class Reader(CalibrationDataReader):
         def __init__(self):
-            self._batches = iter([calib[i:i + batch] for i in range(0, len(calib), batch)])
+            self._batches = iter([calib[i : i + batch] for i in range(0, len(calib), batch)])
 
         def get_next(self):
             x = next(self._batches, None)
@@ -123,8 +135,15 @@ def onnx_int8(model: bytes, calibration: np.ndarray, input_name: str, batch: int
     with tempfile.TemporaryDirectory(prefix="lac-int8-") as d, _quiet_root_logger():
         out = Path(d) / "int8.onnx"
         # A fresh proto: quantize_static rewrites the one it is given.
-        quantize_static(onnx.load_from_string(model), str(out), Reader(), quant_format=QuantFormat.QDQ,
-                        op_types_to_quantize=["Gemm", "MatMul"], per_channel=True,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                        calibrate_method=CalibrationMethod.MinMax)
+        quantize_static(
+            onnx.load_from_string(model),
+            str(out),
+            Reader(),
+            quant_format=QuantFormat.QDQ,
+            op_types_to_quantize=["Gemm", "MatMul"],
+            per_channel=True,
+            activation_type=QuantType.QUInt8,
+            weight_type=QuantType.QInt8,
+            calibrate_method=CalibrationMethod.MinMax,
+        )
         return out.read_bytes()

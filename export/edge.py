@@ -32,12 +32,32 @@ class Target:
 
 TARGETS = {
     "host": Target("host", "cc", (), {"cc": "gcc"}),
-    "aarch64": Target("aarch64", "aarch64-linux-gnu-gcc", ("qemu-aarch64",),
-                      {"aarch64-linux-gnu-gcc": "gcc-aarch64-linux-gnu", "qemu-aarch64": "qemu-user"}),
-    "cortex-m4": Target("cortex-m4", "arm-none-eabi-gcc",
-                        ("qemu-system-arm", "-M", "mps2-an386", "-nographic", "-monitor", "none", "-serial", "none",
-                         "-semihosting-config", "enable=on,target=native", "-icount", "shift=0", "-kernel"),
-                        {"arm-none-eabi-gcc": "gcc-arm-none-eabi", "qemu-system-arm": "qemu-system-arm"}),
+    "aarch64": Target(
+        "aarch64",
+        "aarch64-linux-gnu-gcc",
+        ("qemu-aarch64",),
+        {"aarch64-linux-gnu-gcc": "gcc-aarch64-linux-gnu", "qemu-aarch64": "qemu-user"},
+    ),
+    "cortex-m4": Target(
+        "cortex-m4",
+        "arm-none-eabi-gcc",
+        (
+            "qemu-system-arm",
+            "-M",
+            "mps2-an386",
+            "-nographic",
+            "-monitor",
+            "none",
+            "-serial",
+            "none",
+            "-semihosting-config",
+            "enable=on,target=native",
+            "-icount",
+            "shift=0",
+            "-kernel",
+        ),
+        {"arm-none-eabi-gcc": "gcc-arm-none-eabi", "qemu-system-arm": "qemu-system-arm"},
+    ),
 }
 M4_FLAGS = ("-mcpu=cortex-m4", "-mthumb", "-mfpu=fpv4-sp-d16", "-mfloat-abi=hard")
 NEWLIB_PACKAGE = "libnewlib-arm-none-eabi"
@@ -57,14 +77,15 @@ def missing(target: str) -> list[str]:
 
 
 def _has_newlib() -> bool:
-    res = subprocess.run(["arm-none-eabi-gcc", *M4_FLAGS, "-print-file-name=librdimon.a"], capture_output=True,
-                         text=True)
+    res = subprocess.run(
+        ["arm-none-eabi-gcc", *M4_FLAGS, "-print-file-name=librdimon.a"], capture_output=True, text=True
+    )
     return res.returncode == 0 and Path(res.stdout.strip()).is_absolute() and Path(res.stdout.strip()).exists()
 
 
 def _floats(name: str, values: np.ndarray) -> str:
     flat = np.ascontiguousarray(values, np.float32).reshape(-1).view(np.uint32)
-    rows = [", ".join(f"0x{v:08x}u" for v in flat[i:i + 8]) for i in range(0, len(flat), 8)]
+    rows = [", ".join(f"0x{v:08x}u" for v in flat[i : i + 8]) for i in range(0, len(flat), 8)]
     return f"static const uint32_t {name}[{len(flat)}] = {{\n    " + ",\n    ".join(rows) + "\n};\n"
 
 
@@ -196,7 +217,7 @@ def build(target: str, c_path: Path, obs: np.ndarray, work: Path, opt: str = "-O
     c_path = Path(c_path)
     work = Path(work)
     work.mkdir(parents=True, exist_ok=True)
-    header = next(ln.split('"')[1] for ln in c_path.read_text().splitlines() if ln.startswith("#include \""))
+    header = next(ln.split('"')[1] for ln in c_path.read_text().splitlines() if ln.startswith('#include "'))
     main_c = work / "harness.c"
     main_c.write_text(harness(obs, header, measure=target == "cortex-m4"))
     exe = work / f"actor-{target}"
@@ -208,8 +229,20 @@ def build(target: str, c_path: Path, obs: np.ndarray, work: Path, opt: str = "-O
     else:
         (work / "startup.c").write_text(_M4_STARTUP)
         (work / "mps2.ld").write_text(_M4_LINKER)
-        cmd = [t.compiler, *M4_FLAGS, *common, "--specs=rdimon.specs", "-nostartfiles", "-T", str(work / "mps2.ld"),
-               str(work / "startup.c"), str(main_c), str(c_path), "-o", str(exe)]
+        cmd = [
+            t.compiler,
+            *M4_FLAGS,
+            *common,
+            "--specs=rdimon.specs",
+            "-nostartfiles",
+            "-T",
+            str(work / "mps2.ld"),
+            str(work / "startup.c"),
+            str(main_c),
+            str(c_path),
+            "-o",
+            str(exe),
+        ]
     res = subprocess.run(cmd, capture_output=True, text=True)
     if res.returncode != 0:
         raise EdgeError(f"building for {target} failed ({' '.join(cmd[:1])}): {res.stderr.strip()[:800]}")
@@ -237,7 +270,7 @@ def parse_actions(stdout: str, act_dim: int) -> tuple[np.ndarray, np.ndarray, di
             extra["calibration"] = (int(parts[1]), int(parts[2]))
         else:
             codes.append(int(parts[0]))
-            rows.append([int(p, 16) for p in parts[1:1 + act_dim]])
+            rows.append([int(p, 16) for p in parts[1 : 1 + act_dim]])
     actions = np.asarray(rows, np.uint32).view(np.float32).reshape(len(rows), act_dim)
     if "ticks" in extra and "calibration" in extra:
         instructions, ticks = extra["calibration"]
@@ -252,8 +285,11 @@ def sizes(c_path: Path, work: Path, opt: str = "-O2") -> dict:
     if need:
         raise EdgeError(f"the cortex-m4 target needs {', '.join(need)}: apt-get install {' '.join(need)}")
     obj = Path(work) / "policy-m4.o"
-    res = subprocess.run(["arm-none-eabi-gcc", *M4_FLAGS, "-std=c99", opt, "-ffp-contract=fast", "-c", str(c_path),
-                          "-o", str(obj)], capture_output=True, text=True)
+    res = subprocess.run(
+        ["arm-none-eabi-gcc", *M4_FLAGS, "-std=c99", opt, "-ffp-contract=fast", "-c", str(c_path), "-o", str(obj)],
+        capture_output=True,
+        text=True,
+    )
     if res.returncode != 0:
         raise EdgeError(f"compiling {c_path} for the Cortex-M4F failed: {res.stderr.strip()[:500]}")
     out = subprocess.run(["arm-none-eabi-size", "-A", str(obj)], capture_output=True, text=True, check=True).stdout
@@ -263,8 +299,14 @@ def sizes(c_path: Path, work: Path, opt: str = "-O2") -> dict:
         if len(parts) >= 2 and parts[0].startswith(".") and parts[1].isdigit():
             sec[parts[0]] = sec.get(parts[0], 0) + int(parts[1])
     pick = lambda pre: sum(v for k, v in sec.items() if k.startswith(pre))  # noqa: E731
-    return {"text": pick(".text"), "rodata": pick(".rodata"), "data": pick(".data"), "bss": pick(".bss"),
-            "flash": pick(".text") + pick(".rodata") + pick(".data"), "ram": pick(".data") + pick(".bss")}
+    return {
+        "text": pick(".text"),
+        "rodata": pick(".rodata"),
+        "data": pick(".data"),
+        "bss": pick(".bss"),
+        "flash": pick(".text") + pick(".rodata") + pick(".data"),
+        "ram": pick(".data") + pick(".bss"),
+    }
 
 
 __all__ = ["TARGETS", "EdgeError", "build", "harness", "missing", "parse_actions", "run", "sizes"]

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import itertools
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
 TOLERANCE = {"onnx": 1e-5, "tflite": 1e-4}
 
 
-def parity_observations(dataset_obs: np.ndarray | None, low: np.ndarray, high: np.ndarray, n: int = 1000,
-                        seed: int = 0) -> tuple[np.ndarray, str]:
+def parity_observations(
+    dataset_obs: np.ndarray | None, low: np.ndarray, high: np.ndarray, n: int = 1000, seed: int = 0
+) -> tuple[np.ndarray, str]:
     """Half dataset observations, half random ones inside the space.
 
     Where a bound is infinite (OGBench's observation spaces are unbounded) the random ones are
@@ -40,8 +41,14 @@ def parity_noise(n: int, shape: tuple, seed: int = 2) -> np.ndarray | None:
     return np.random.default_rng(seed).standard_normal((n, *shape), dtype=np.float32)
 
 
-def measure(reference: Callable, exported: Callable, obs: np.ndarray, batch: int = 64, singles: int = 1000,
-            noise: np.ndarray | None = None) -> dict:
+def measure(
+    reference: Callable,
+    exported: Callable,
+    obs: np.ndarray,
+    batch: int = 64,
+    singles: int = 1000,
+    noise: np.ndarray | None = None,
+) -> dict:
     """Max and mean |exported - reference| at batch 64 over ``obs`` and at batch 1 over its first ``singles``.
 
     With ``noise`` (one row per observation) both functions are called as ``f(obs, noise)``.
@@ -50,16 +57,18 @@ def measure(reference: Callable, exported: Callable, obs: np.ndarray, batch: int
     diff_b = np.abs(out.astype(np.float64) - ref)
     diff_1 = np.abs(out1.astype(np.float64) - ref[: len(out1)])
     return {
-        "observations": int(len(obs)),
+        "observations": len(obs),
         "batch_64": {"max_abs": float(diff_b.max()), "mean_abs": float(diff_b.mean())},
-        "batch_1": {"max_abs": float(diff_1.max()), "mean_abs": float(diff_1.mean()), "count": int(len(out1))},
+        "batch_1": {"max_abs": float(diff_1.max()), "mean_abs": float(diff_1.mean()), "count": len(out1)},
         "max_abs": float(np.max([diff_b.max(), diff_1.max()])),  # NaN if either is (builtin max would drop it)
     }
 
 
-def _outputs(reference: Callable, exported: Callable, obs: np.ndarray, batch: int, singles: int,
-             noise: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _outputs(
+    reference: Callable, exported: Callable, obs: np.ndarray, batch: int, singles: int, noise: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The reference at ``batch``, the exported model at ``batch`` and at batch 1 over the first ``singles``."""
+
     def rows(i, j):
         return (obs[i:j],) if noise is None else (obs[i:j], noise[i:j])
 
@@ -72,9 +81,18 @@ def _outputs(reference: Callable, exported: Callable, obs: np.ndarray, batch: in
 MAX_FLIP_FRACTION = 0.01  # of the gate's action comparisons: near-ties are rare, a flat critic's many are not
 
 
-def selection_parity(reference: Callable, exported: Callable, scored_reference: Callable, scored_exported: Callable,
-                     obs: np.ndarray, noise: np.ndarray, act_dim: int, tol: float, batch: int = 64,
-                     singles: int = 1000) -> dict:
+def selection_parity(
+    reference: Callable,
+    exported: Callable,
+    scored_reference: Callable,
+    scored_exported: Callable,
+    obs: np.ndarray,
+    noise: np.ndarray,
+    act_dim: int,
+    tol: float,
+    batch: int = 64,
+    singles: int = 1000,
+) -> dict:
     """Parity of a family that picks the best of N candidates by Q (IDQL, CAC), whose action can flip at a
     near-tie of two scores however close the engines' arithmetic is.
 
@@ -92,11 +110,16 @@ def selection_parity(reference: Callable, exported: Callable, scored_reference: 
     ref_s, out_s, out_s1 = _outputs(scored_reference, scored_exported, obs, batch, singles, noise)
     n = ref_s.shape[1] // (act_dim + 1)
     cand = ref_s[:, : n * act_dim].reshape(len(obs), n, act_dim).astype(np.float64)
-    scores = ref_s[:, n * act_dim:].astype(np.float64)
-    cand_err = np.max([np.abs(out_s[:, : n * act_dim] - ref_s[:, : n * act_dim]).max(),
-                       np.abs(out_s1[:, : n * act_dim] - ref_s[: len(out_s1), : n * act_dim]).max()])
-    score_err = np.max([np.abs(out_s[:, n * act_dim:] - scores).max(),
-                        np.abs(out_s1[:, n * act_dim:] - scores[: len(out_s1)]).max()])
+    scores = ref_s[:, n * act_dim :].astype(np.float64)
+    cand_err = np.max(
+        [
+            np.abs(out_s[:, : n * act_dim] - ref_s[:, : n * act_dim]).max(),
+            np.abs(out_s1[:, : n * act_dim] - ref_s[: len(out_s1), : n * act_dim]).max(),
+        ]
+    )
+    score_err = np.max(
+        [np.abs(out_s[:, n * act_dim :] - scores).max(), np.abs(out_s1[:, n * act_dim :] - scores[: len(out_s1)]).max()]
+    )
     scale = max(1.0, float(np.abs(scores).max()))
     finite = all(np.isfinite(x).all() for x in (ref_a, out_a, out_a1, ref_s, out_s, out_s1))
     flips, unexplained, max_gap = 0, 0, 0.0
@@ -107,15 +130,28 @@ def selection_parity(reference: Callable, exported: Callable, scored_reference: 
             max_gap = max(max_gap, gap)
             unexplained += not np.isfinite(gap)  # _tie_gap is within 2e or inf
     fraction = flips / (len(out_a) + len(out_a1))
-    return {"candidates_max_abs": float(cand_err), "scores_max_abs": float(score_err), "scores_scale": scale,
-            "flips": int(flips), "flip_fraction": float(fraction), "max_flip_fraction": MAX_FLIP_FRACTION,
-            "unexplained_flips": int(unexplained), "max_flip_gap": float(max_gap),
-            "passed": bool(finite and cand_err <= tol and score_err <= tol * scale and unexplained == 0
-                           and fraction <= MAX_FLIP_FRACTION)}
+    return {
+        "candidates_max_abs": float(cand_err),
+        "scores_max_abs": float(score_err),
+        "scores_scale": scale,
+        "flips": int(flips),
+        "flip_fraction": float(fraction),
+        "max_flip_fraction": MAX_FLIP_FRACTION,
+        "unexplained_flips": int(unexplained),
+        "max_flip_gap": float(max_gap),
+        "passed": bool(
+            finite
+            and cand_err <= tol
+            and score_err <= tol * scale
+            and unexplained == 0
+            and fraction <= MAX_FLIP_FRACTION
+        ),
+    }
 
 
-def _tie_gap(cand: np.ndarray, scores: np.ndarray, action: np.ndarray, margin: float, tol: float,
-             most: int = 10) -> float:
+def _tie_gap(
+    cand: np.ndarray, scores: np.ndarray, action: np.ndarray, margin: float, tol: float, most: int = 10
+) -> float:
     """How far below the best score the candidates are that ``action`` was picked from: the selection returns
     the mean of the candidates tied at the top (usually one), so ``action`` is one candidate within ``margin``
     of the best or the mean of several; inf if it is neither (means are searched among ``most`` at most)."""

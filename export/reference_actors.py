@@ -9,8 +9,8 @@ so no backend can constant-fold it away. Every field is a field of :class:`Refer
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import flax.linen as nn
 import jax
@@ -42,17 +42,20 @@ class ReferenceSpec:
 
 # Table 4's baselines. Candidate counts follow the original methods: IDQL samples 32 actions and
 # picks one with its critic; IFQL (FQL paper) samples 32 as well.
-BASELINES: dict[str, ReferenceSpec] = {s.name: s for s in [
-    ReferenceSpec("IQL", "Gaussian, 1 step", "gaussian"),
-    ReferenceSpec("ReBRAC", "Deterministic, 1 step", "deterministic"),
-    ReferenceSpec("IDQL", "Diffusion, 10 steps", "diffusion", steps=10, candidates=32),
-    ReferenceSpec("SRPO", "Diffusion, 1 step", "deterministic"),
-    ReferenceSpec("CAC", "Distilled Diffusion, 1 step", "onestep"),
-    ReferenceSpec("FBRAC", "Flow, 10 steps", "flow", steps=10),
-    ReferenceSpec("FAWAC", "Flow, 10 steps", "flow", steps=10),
-    ReferenceSpec("IFQL", "Flow, 10 steps", "flow", steps=10, candidates=32),
-    ReferenceSpec("FQL", "Distilled Flow, 1 step", "onestep"),
-]}
+BASELINES: dict[str, ReferenceSpec] = {
+    s.name: s
+    for s in [
+        ReferenceSpec("IQL", "Gaussian, 1 step", "gaussian"),
+        ReferenceSpec("ReBRAC", "Deterministic, 1 step", "deterministic"),
+        ReferenceSpec("IDQL", "Diffusion, 10 steps", "diffusion", steps=10, candidates=32),
+        ReferenceSpec("SRPO", "Diffusion, 1 step", "deterministic"),
+        ReferenceSpec("CAC", "Distilled Diffusion, 1 step", "onestep"),
+        ReferenceSpec("FBRAC", "Flow, 10 steps", "flow", steps=10),
+        ReferenceSpec("FAWAC", "Flow, 10 steps", "flow", steps=10),
+        ReferenceSpec("IFQL", "Flow, 10 steps", "flow", steps=10, candidates=32),
+        ReferenceSpec("FQL", "Distilled Flow, 1 step", "onestep"),
+    ]
+}
 LAC_REFERENCES: dict[str, ReferenceSpec] = {
     "LAC-S": ReferenceSpec("LAC-S", "Det. [256]x2", "deterministic", hidden=(256, 256)),
     "LAC-L": ReferenceSpec("LAC-L", "Det. [512]x4", "deterministic", hidden=(512, 512, 512, 512)),
@@ -136,8 +139,9 @@ def input_names(example_inputs: tuple) -> list[str]:
 
 def to_onnx_bytes(fn: Callable, example_inputs: tuple, opset: int = 20) -> bytes:
     """Export a reference graph with the same exporter and opset as LAC actors (one Gelu node per layer)."""
-    return onnx_from_jax(fn, [x.shape for x in example_inputs], input_names(example_inputs), opset=opset,
-                         model_name="reference_actor")
+    return onnx_from_jax(
+        fn, [x.shape for x in example_inputs], input_names(example_inputs), opset=opset, model_name="reference_actor"
+    )
 
 
 def to_tflite_bytes(fn: Callable, example_inputs: tuple) -> bytes:

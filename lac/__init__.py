@@ -22,4 +22,4 @@ def __getattr__(name):
     raise AttributeError(f"module 'lac' has no attribute {name!r}")
 
 
-__all__ = ["__version__", "load", "LoadError", "Policy"]
+__all__ = ["LoadError", "Policy", "__version__", "load"]

@@ -177,7 +177,8 @@ class LAC:
         q = lambda o, a: self.q_value(critic_params, o, a)  # noqa: E731  (line 8: the just-updated critic)
         adv = None if adv is None else jax.lax.stop_gradient(adv)
         (a_loss, a_info), a_grads = jax.value_and_grad(fam.loss, has_aux=True)(
-            state.actor_params, state.actor_target, batch, k_actor, q, adv, state.step)
+            state.actor_params, state.actor_target, batch, k_actor, q, adv, state.step
+        )
         a_updates, actor_opt = opt.update(a_grads, state.actor_opt, state.actor_params)
         actor_params = optax.apply_updates(state.actor_params, a_updates)
 

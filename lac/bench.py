@@ -13,14 +13,15 @@ from pathlib import Path
 import numpy as np
 
 from lac.errors import UserError
-from runtime.latency import (Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner,
-                             time_calls)
+from runtime.latency import Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner, time_calls
 
 BACKENDS = ("onnxruntime", "tflite", "native", "jax")
 FORMAT_BACKEND = {"onnx": "onnxruntime", "tflite": "tflite", "c": "native"}
-UNTRAINED_NOTE = ("Reference actors are untrained graphs with each method's inference structure (network "
-                  "size, denoising/integration steps, candidate sampling and critic selection): their latency "
-                  "depends on structure, not weights. LAC actors given as artifacts are the real exported actors.")
+UNTRAINED_NOTE = (
+    "Reference actors are untrained graphs with each method's inference structure (network "
+    "size, denoising/integration steps, candidate sampling and critic selection): their latency "
+    "depends on structure, not weights. LAC actors given as artifacts are the real exported actors."
+)
 
 
 def _jax_runner(fn, inputs):
@@ -76,14 +77,27 @@ def _artifact_entry(path: Path) -> dict:
         name += f" {precision}"
     hidden = meta.get("actor_hidden", [])
     noise = meta.get("noise") or {}
-    entry = {"method": name, "actor": _actor_text(family, hidden, meta.get("steps_at_inference", 1), noise,
-                                                  bool(meta.get("critic_in_graph", family == "idql"))),
-             "source": str(policy.source), "artifact": meta["artifact"], "preset": preset, "precision": precision,
-             "family": family, "noise_shape": list(noise.get("shape", [])),
-             "bytes": Path(getattr(policy._backend, "library", policy.source)).stat().st_size,
-             "env_id": meta.get("env_id"), "training_step": meta.get("training_step"),
-             "parity_max_abs": (meta.get("parity") or {}).get("max_abs"),
-             "obs_dim": int(policy.observation_space.shape[0])}
+    entry = {
+        "method": name,
+        "actor": _actor_text(
+            family,
+            hidden,
+            meta.get("steps_at_inference", 1),
+            noise,
+            bool(meta.get("critic_in_graph", family == "idql")),
+        ),
+        "source": str(policy.source),
+        "artifact": meta["artifact"],
+        "preset": preset,
+        "precision": precision,
+        "family": family,
+        "noise_shape": list(noise.get("shape", [])),
+        "bytes": Path(getattr(policy._backend, "library", policy.source)).stat().st_size,
+        "env_id": meta.get("env_id"),
+        "training_step": meta.get("training_step"),
+        "parity_max_abs": (meta.get("parity") or {}).get("max_abs"),
+        "obs_dim": int(policy.observation_space.shape[0]),
+    }
     entry.update(run_score(policy.source))
     return entry
 
@@ -103,8 +117,11 @@ def plot_inputs(paths, log=print) -> list[str]:
     keep = []
     for p in map(Path, paths):
         if p.is_dir() and not (p / "policy.onnx").exists():
-            why = "only policy.tflite (Figure 1 times ONNX Runtime)" if (p / "policy.tflite").exists() else \
-                "no exported policy"
+            why = (
+                "only policy.tflite (Figure 1 times ONNX Runtime)"
+                if (p / "policy.tflite").exists()
+                else "no exported policy"
+            )
             log(f"skipped {p}: {why}; export it with `lac export {p}`")
             continue
         keep.append(str(p))
@@ -122,14 +139,25 @@ def refresh_scores(doc: dict, log=print) -> dict:
             r.update(run_score(r["source"]))
         step, scored = r.get("training_step"), r.get("score_step")
         if r.get("score") is not None and step is not None and scored is not None and int(step) != int(scored):
-            log(f"warning: {r['method']}: the artifact is from step {step} but its run's score is from step "
-                f"{scored}; export the run again (`lac export RUN_DIR`) to plot its final actor")
+            log(
+                f"warning: {r['method']}: the artifact is from step {step} but its run's score is from step "
+                f"{scored}; export the run again (`lac export RUN_DIR`) to plot its final actor"
+            )
     return doc
 
 
-def run_latency(policies=(), baselines: str = "all", backends=("onnxruntime",), protocol: Protocol = Protocol(),
-                obs_dim: int | None = None, act_dim: int = 5, candidates: int | None = None,
-                hidden: tuple[int, ...] | None = None, progress: bool = True, log=print) -> dict:
+def run_latency(
+    policies=(),
+    baselines: str = "all",
+    backends=("onnxruntime",),
+    protocol: Protocol = Protocol(),  # noqa: B008 - a frozen dataclass: the default is never mutated
+    obs_dim: int | None = None,
+    act_dim: int = 5,
+    candidates: int | None = None,
+    hidden: tuple[int, ...] | None = None,
+    progress: bool = True,
+    log=print,
+) -> dict:
     """Measure every (graph, backend) pair; return the results document (JSON-able)."""
     from export import reference_actors as ref
 
@@ -149,8 +177,12 @@ def run_latency(policies=(), baselines: str = "all", backends=("onnxruntime",), 
         unknown = [n for n in names if n not in ref.BASELINES]
         if unknown:
             raise UserError(f"unknown baselines {unknown}; choose from {', '.join(ref.BASELINES)}")
-    specs = [ref.with_fields(ref.BASELINES[n], candidates=candidates if ref.BASELINES[n].candidates > 1 else None,
-                             hidden=hidden) for n in names]
+    specs = [
+        ref.with_fields(
+            ref.BASELINES[n], candidates=candidates if ref.BASELINES[n].candidates > 1 else None, hidden=hidden
+        )
+        for n in names
+    ]
     have = {a["method"] for a in artifacts}
     trained = {FAMILY_METHOD[a["family"]] for a in artifacts if a.get("family", "deterministic") != "deterministic"}
     specs = [s for s in specs if s.name not in trained]  # untrained graphs only for methods not trained
@@ -161,8 +193,14 @@ def run_latency(policies=(), baselines: str = "all", backends=("onnxruntime",), 
     for spec in specs:
         fn, example = ref.build(spec, obs_dim, act_dim, batch=protocol.batch)
         inputs = tuple(rng.normal(size=x.shape).astype(np.float32) for x in example)
-        entry = {"method": spec.name, "actor": spec.actor, "source": "reference graph (untrained)",
-                 "steps": spec.steps, "candidates": spec.candidates, "hidden": list(spec.hidden)}
+        entry = {
+            "method": spec.name,
+            "actor": spec.actor,
+            "source": "reference graph (untrained)",
+            "steps": spec.steps,
+            "candidates": spec.candidates,
+            "hidden": list(spec.hidden),
+        }
         jobs.append((entry, fn, inputs))
     for art in artifacts:
         jobs.append((art, None, None))
@@ -189,13 +227,20 @@ def run_latency(policies=(), baselines: str = "all", backends=("onnxruntime",), 
         bar.close()
     for backend in backends:
         rows = [r for r in results if r["backend"] == backend]
-        base = next((r for r in rows if r["method"] == "LAC-S" and "artifact" in r), None) or \
-            next((r for r in rows if r["method"] == "LAC-S"), None)
+        base = next((r for r in rows if r["method"] == "LAC-S" and "artifact" in r), None) or next(
+            (r for r in rows if r["method"] == "LAC-S"), None
+        )
         for r in rows:
             r["speedup_vs_lac_s"] = r["mean_ms"] / base["mean_ms"] if base else None
-    return {"protocol": {**protocol.__dict__}, "obs_dim": obs_dim, "act_dim": act_dim, "note": UNTRAINED_NOTE,
-            "machine": machine_info(), "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-            "results": results}
+    return {
+        "protocol": {**protocol.__dict__},
+        "obs_dim": obs_dim,
+        "act_dim": act_dim,
+        "note": UNTRAINED_NOTE,
+        "machine": machine_info(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "results": results,
+    }
 
 
 def _make_call(entry, fn, inputs, backend, protocol: Protocol, ref):
@@ -240,20 +285,26 @@ def _native_reference(model: bytes, inputs):
 
 
 def markdown_table(doc: dict) -> str:
-    rows = ["| Method | Actor (inference) | Backend | Mean (ms) | p50 | p90 | p99 | Speed-up vs LAC-S | Size (KiB) "
-            "| Source |",
-            "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |"]
+    rows = [
+        "| Method | Actor (inference) | Backend | Mean (ms) | p50 | p90 | p99 | Speed-up vs LAC-S | Size (KiB) "
+        "| Source |",
+        "| --- | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | --- |",
+    ]
     for r in doc["results"]:
         sp = r.get("speedup_vs_lac_s")
         src = f"artifact ({r.get('precision', 'float32')})" if "artifact" in r else "reference"
         size = f"{r['bytes'] / 1024:.1f}" if "bytes" in r else ""
-        rows.append(f"| {r['method']} | {r['actor']} | {r['backend']} | {r['mean_ms']:.4f} | {r['p50_ms']:.4f} | "
-                    f"{r['p90_ms']:.4f} | {r['p99_ms']:.4f} | {'' if sp is None else f'{sp:.2f}x'} | {size} | {src} |")
+        rows.append(
+            f"| {r['method']} | {r['actor']} | {r['backend']} | {r['mean_ms']:.4f} | {r['p50_ms']:.4f} | "
+            f"{r['p90_ms']:.4f} | {r['p99_ms']:.4f} | {'' if sp is None else f'{sp:.2f}x'} | {size} | {src} |"
+        )
     p = doc["protocol"]
     m = doc["machine"]
     rows.append("")
-    rows.append(f"Batch {p['batch']}, {p['warmup']} warm-up + {p['iters']} measured calls, {p['threads']} thread(s); "
-                f"{m['cpu']} ({m['cores']} cores). {doc['note']}")
+    rows.append(
+        f"Batch {p['batch']}, {p['warmup']} warm-up + {p['iters']} measured calls, {p['threads']} thread(s); "
+        f"{m['cpu']} ({m['cores']} cores). {doc['note']}"
+    )
     return "\n".join(rows) + "\n"
 
 
@@ -274,13 +325,25 @@ def plot(doc: dict, out: Path, scores: dict | None = None) -> Path:
                 continue
             seen = True
             lac_point = r["method"].startswith("LAC")
-            ax.scatter(r["mean_ms"], score, s=60, marker="*" if lac_point else "o",
-                       color="tab:red" if lac_point else "tab:blue")
-            ax.annotate(f"{r['method']} ({backend})", (r["mean_ms"], score), textcoords="offset points",
-                        xytext=(5, 4), fontsize=8)
+            ax.scatter(
+                r["mean_ms"],
+                score,
+                s=60,
+                marker="*" if lac_point else "o",
+                color="tab:red" if lac_point else "tab:blue",
+            )
+            ax.annotate(
+                f"{r['method']} ({backend})",
+                (r["mean_ms"], score),
+                textcoords="offset points",
+                xytext=(5, 4),
+                fontsize=8,
+            )
     if not seen:
-        raise UserError("no method has a score: pass --scores SCORES.json ({\"METHOD\": success_percent, ...}) "
-                        "or measure artifacts from run directories that have summary.json")
+        raise UserError(
+            'no method has a score: pass --scores SCORES.json ({"METHOD": success_percent, ...}) '
+            "or measure artifacts from run directories that have summary.json"
+        )
     ax.set_xscale("log")
     ax.margins(x=0.35, y=0.12)  # room for the labels of the slowest and the best points
     ax.set(xlabel="per-action latency (ms, log scale)", ylabel="success (%)", title="success vs latency")

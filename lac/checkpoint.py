@@ -68,8 +68,14 @@ def list_checkpoints(ckpt_dir: Path) -> list[Path]:
 
 def seal(payload: bytes) -> bytes:
     """The envelope: the payload and its sha256."""
-    return serialization.msgpack_serialize({"format": ENVELOPE_FORMAT, "version": ENVELOPE_VERSION,
-                                            "sha256": hashlib.sha256(payload).hexdigest(), "payload": payload})
+    return serialization.msgpack_serialize(
+        {
+            "format": ENVELOPE_FORMAT,
+            "version": ENVELOPE_VERSION,
+            "sha256": hashlib.sha256(payload).hexdigest(),
+            "payload": payload,
+        }
+    )
 
 
 def _unseal(path: Path, data: bytes) -> bytes:
@@ -77,32 +83,47 @@ def _unseal(path: Path, data: bytes) -> bytes:
     try:
         outer = serialization.msgpack_restore(data)
     except Exception as e:
-        raise CheckpointError(f"checkpoint {path} cannot be read ({type(e).__name__}: {e}); it is truncated or "
-                              f"corrupted. {_older_hint(path)}") from e
+        raise CheckpointError(
+            f"checkpoint {path} cannot be read ({type(e).__name__}: {e}); it is truncated or "
+            f"corrupted. {_older_hint(path)}"
+        ) from e
     if isinstance(outer, dict) and outer.get("format") == ENVELOPE_FORMAT:
         if outer.get("version") != ENVELOPE_VERSION or set(outer) != {"format", "version", "sha256", "payload"}:
-            raise CheckpointError(f"checkpoint {path} has an unknown envelope (version {outer.get('version')!r}, "
-                                  f"fields {sorted(outer)}): corrupted, or written by a newer lac-rl. "
-                                  f"{_older_hint(path)}")
+            raise CheckpointError(
+                f"checkpoint {path} has an unknown envelope (version {outer.get('version')!r}, "
+                f"fields {sorted(outer)}): corrupted, or written by a newer lac-rl. "
+                f"{_older_hint(path)}"
+            )
         payload, recorded = outer.get("payload"), outer.get("sha256")
         if not isinstance(payload, bytes) or hashlib.sha256(payload).hexdigest() != recorded:
-            raise CheckpointError(f"checkpoint {path} failed its integrity check (sha256 of its content does not "
-                                  f"match the recorded digest): the file is corrupted. {_older_hint(path)}")
+            raise CheckpointError(
+                f"checkpoint {path} failed its integrity check (sha256 of its content does not "
+                f"match the recorded digest): the file is corrupted. {_older_hint(path)}"
+            )
         return payload
     if isinstance(outer, dict) and {"state", "extra", "step"} <= set(outer) and "format" not in outer:
-        warnings.warn(f"checkpoint {path} was written before checkpoints carried a digest; it cannot be checked "
-                      f"for corruption", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"checkpoint {path} was written before checkpoints carried a digest; it cannot be checked for corruption",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return data
-    raise CheckpointError(f"checkpoint {path} is not a LAC checkpoint (or its header is corrupted). "
-                          f"{_older_hint(path)}")
+    raise CheckpointError(
+        f"checkpoint {path} is not a LAC checkpoint (or its header is corrupted). {_older_hint(path)}"
+    )
 
 
 def _older_hint(path: Path) -> str:
-    older = [p for p in list_checkpoints(Path(path).parent) if _step_of(p) < _step_of(path)] \
-        if _NAME.match(Path(path).name) else []
+    older = (
+        [p for p in list_checkpoints(Path(path).parent) if _step_of(p) < _step_of(path)]
+        if _NAME.match(Path(path).name)
+        else []
+    )
     if older:
-        return (f"Move it aside to resume from the previous checkpoint {older[-1].name}, or name that one with "
-                f"--checkpoint {older[-1]}.")
+        return (
+            f"Move it aside to resume from the previous checkpoint {older[-1].name}, or name that one with "
+            f"--checkpoint {older[-1]}."
+        )
     return "No older checkpoint is left in its directory; the run has to start again."
 
 
@@ -129,13 +150,16 @@ def load(path: Path, template):
         extra = json.loads(payload["extra"])
         step = int(payload["step"])
     except Exception as e:  # msgpack raises several types on truncated or foreign bytes
-        raise CheckpointError(f"checkpoint {path} cannot be restored ({type(e).__name__}: {e}). "
-                              f"{_older_hint(path)}") from e
+        raise CheckpointError(
+            f"checkpoint {path} cannot be restored ({type(e).__name__}: {e}). {_older_hint(path)}"
+        ) from e
     # Shapes must match the template exactly (from_state_dict does not check them).
     for a, b in zip(jax.tree_util.tree_leaves(template), jax.tree_util.tree_leaves(state)):
         if np.shape(a) != np.shape(b):
-            raise CheckpointError(f"checkpoint {path} does not match this configuration "
-                                  f"(a parameter has shape {np.shape(b)}, expected {np.shape(a)})")
+            raise CheckpointError(
+                f"checkpoint {path} does not match this configuration "
+                f"(a parameter has shape {np.shape(b)}, expected {np.shape(a)})"
+            )
     return state, extra, step
 
 

@@ -12,8 +12,17 @@ from lac.errors import UserError
 FAMILIES = ("deterministic", "fql", "fawac", "idql", "cac")
 # What a resumed run may change: its length and its bookkeeping, never what it learns (evaluation draws
 # its own seeds, so the training stream stays bit-exact).
-RESUME_SETTINGS = ("steps", "eval_every", "eval_episodes", "log_every", "checkpoint_every", "keep_checkpoints",
-                   "progress", "data_dir", "generate_data")
+RESUME_SETTINGS = (
+    "steps",
+    "eval_every",
+    "eval_episodes",
+    "log_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+    "progress",
+    "data_dir",
+    "generate_data",
+)
 
 
 class ConfigError(UserError, ValueError):
@@ -80,7 +89,7 @@ class Config:
     keep_checkpoints: int = 3
     progress: bool = True
 
-    def validate(self) -> "Config":
+    def validate(self) -> Config:
         from lac.data.names import parse
         from lac.data.own import check_source
 
@@ -100,18 +109,27 @@ class Config:
             (self.family in FAMILIES, f"family must be one of {', '.join(FAMILIES)}, got {self.family!r}"),
             (self.q_agg in ("mean", "min"), "q_agg must be mean or min"),
             (self.critic_ensemble >= 1, "critic_ensemble must be >= 1"),
-            (self.flow_steps >= 1 and self.diffusion_steps >= 1 and self.num_samples >= 1,
-             "flow_steps, diffusion_steps and num_samples must be >= 1"),
-            (self.consistency_steps >= 2 and self.consistency_sample_steps >= 1,
-             "consistency_steps must be >= 2, consistency_sample_steps >= 1"),
+            (
+                self.flow_steps >= 1 and self.diffusion_steps >= 1 and self.num_samples >= 1,
+                "flow_steps, diffusion_steps and num_samples must be >= 1",
+            ),
+            (
+                self.consistency_steps >= 2 and self.consistency_sample_steps >= 1,
+                "consistency_steps must be >= 2, consistency_sample_steps >= 1",
+            ),
             (self.consistency_horizon is None or self.consistency_horizon >= 1, "consistency_horizon must be >= 1"),
             (0 < self.expectile < 1, "expectile must be in (0, 1)"),
-            (self.critic_loss in ("categorical", "mse"), f"critic_loss must be categorical or mse"),
+            (self.critic_loss in ("categorical", "mse"), "critic_loss must be categorical or mse"),
             (self.support in ("literal", "data", "scaled"), "support must be literal, data or scaled"),
             (self.actor_loss in ("fql", "rebrac", "eq5"), "actor_loss must be fql, rebrac or eq5"),
             (self.num_atoms >= 2, "num_atoms must be >= 2"),
-            (self.critic_width >= 1 and self.critic_blocks >= 1 and self.critic_sublayers >= 1
-             and self.critic_depth >= 1, "critic sizes must be >= 1"),
+            (
+                self.critic_width >= 1
+                and self.critic_blocks >= 1
+                and self.critic_sublayers >= 1
+                and self.critic_depth >= 1,
+                "critic sizes must be >= 1",
+            ),
             (len(self.actor_hidden) >= 1 and min(self.actor_hidden) >= 1, "actor_hidden needs >= 1 layer"),
             ((self.v_min is None) == (self.v_max is None), "give both v_min and v_max, or neither"),
             (self.v_min is None or self.v_min < self.v_max, "v_min must be < v_max"),
@@ -132,7 +150,7 @@ class Config:
             v, ann = getattr(self, f.name), str(f.type)
             if v is None and "None" in ann:
                 continue
-            if ann.startswith("Literal") or ann.startswith("str"):
+            if ann.startswith(("Literal", "str")):
                 ok = isinstance(v, str)
             elif ann.startswith("tuple[int"):
                 ok = isinstance(v, tuple) and all(isinstance(x, int) and not isinstance(x, bool) for x in v)
@@ -146,13 +164,21 @@ class Config:
                 raise AssertionError(f"Config.{f.name}: no type check for {ann}")
             if not ok:
                 base = ann.split(" | ")[0]
-                kind = base.replace("Literal[", "one of ").rstrip("]") if base.startswith("Literal") else \
-                    {"tuple[int, ...]": "a list of integers", "int": "an integer", "float": "a number",
-                     "bool": "true or false", "str": "a string"}[base]
+                kind = (
+                    base.replace("Literal[", "one of ").rstrip("]")
+                    if base.startswith("Literal")
+                    else {
+                        "tuple[int, ...]": "a list of integers",
+                        "int": "an integer",
+                        "float": "a number",
+                        "bool": "true or false",
+                        "str": "a string",
+                    }[base]
+                )
                 raise ConfigError(f"{f.name} must be {kind}{' (or unset)' if 'None' in ann else ''}, got {v!r}")
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Config":
+    def from_dict(cls, d: dict) -> Config:
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -165,12 +191,15 @@ class Config:
 
 # The generative families' own critics (docs/families.md): FQL's default value MLP for FQL and FAWAC,
 # the official IDQL and CAC codes' twin critics for those two; 1-step targets, MSE.
-_FQL_CRITIC = dict(critic="mlp_ln", critic_width=512, critic_depth=4, critic_ensemble=2, q_agg="mean",
-                   critic_loss="mse", n_step=1)
-_IDQL_CRITIC = dict(critic="mlp", critic_width=256, critic_depth=2, critic_ensemble=2, q_agg="min",
-                    critic_loss="mse", n_step=1)
-_CAC_CRITIC = dict(critic="mlp", critic_width=256, critic_depth=3, critic_ensemble=2, q_agg="min",
-                   critic_loss="mse", n_step=1)
+_FQL_CRITIC = dict(
+    critic="mlp_ln", critic_width=512, critic_depth=4, critic_ensemble=2, q_agg="mean", critic_loss="mse", n_step=1
+)
+_IDQL_CRITIC = dict(
+    critic="mlp", critic_width=256, critic_depth=2, critic_ensemble=2, q_agg="min", critic_loss="mse", n_step=1
+)
+_CAC_CRITIC = dict(
+    critic="mlp", critic_width=256, critic_depth=3, critic_ensemble=2, q_agg="min", critic_loss="mse", n_step=1
+)
 
 PRESETS: dict[str, dict] = {
     # Table 6: 32-layer ResMLP categorical critic, n=4, small actor.
@@ -181,12 +210,15 @@ PRESETS: dict[str, dict] = {
     # Table 5's generative families, each on its original critic (as the FQL paper's baselines were
     # run) and with "+lac", the LAC critic above; the actor and its objective are the same in both.
     # See docs/families.md for the sources and every deviation.
-    **{name: dict(family=fam, actor_hidden=(512,) * 4, **critic, **({"num_samples": 50} if fam == "cac" else {}))
-       for fam, own in (("fql", _FQL_CRITIC), ("fawac", _FQL_CRITIC), ("idql", _IDQL_CRITIC), ("cac", _CAC_CRITIC))
-       for name, critic in ((fam, own), (f"{fam}+lac", {}))},
+    **{
+        name: dict(family=fam, actor_hidden=(512,) * 4, **critic, **({"num_samples": 50} if fam == "cac" else {}))
+        for fam, own in (("fql", _FQL_CRITIC), ("fawac", _FQL_CRITIC), ("idql", _IDQL_CRITIC), ("cac", _CAC_CRITIC))
+        for name, critic in ((fam, own), (f"{fam}+lac", {}))
+    },
     # A tiny configuration for tests and the demo (minutes on 2 CPU cores).
-    "tiny": dict(critic_width=64, critic_blocks=2, critic_sublayers=2, num_atoms=51, actor_hidden=(64, 64),
-                 batch_size=64),
+    "tiny": dict(
+        critic_width=64, critic_blocks=2, critic_sublayers=2, num_atoms=51, actor_hidden=(64, 64), batch_size=64
+    ),
 }
 
 
@@ -245,8 +277,10 @@ def resolve(cfg: Config) -> Config:
     if alpha is None and cfg.family in FAMILY_ALPHA:
         alpha = FAMILY_ALPHA[cfg.family].get(fam, 0.0 if cfg.family == "idql" else None)
         if alpha is None:
-            raise ConfigError(f"no tuned alpha for family {cfg.family} on {fam} environments; give one "
-                              f"(--alpha: {cfg.family}'s {'AWR inverse temperature' if cfg.family == 'fawac' else 'Q weight eta'})")
+            raise ConfigError(
+                f"no tuned alpha for family {cfg.family} on {fam} environments; give one "
+                f"(--alpha: {cfg.family}'s {'AWR inverse temperature' if cfg.family == 'fawac' else 'Q weight eta'})"
+            )
     return dataclasses.replace(
         cfg,
         gamma=cfg.gamma if cfg.gamma is not None else d["gamma"],
@@ -270,4 +304,3 @@ def value_support(cfg: Config, reward_min: float, reward_max: float, num_subtask
     if hi - lo < 1e-6:
         hi = lo + 1.0
     return float(lo), float(hi), scale
-

@@ -31,15 +31,28 @@ class Critic:
     def describe(self, in_sample: bool) -> dict:
         """What the run's metadata records of the critic side (docs/families.md has the reasons)."""
         c = self.cfg
-        head = (f"categorical over {c.num_atoms} atoms in [{self.v_min:g}, {self.v_max:g}], Q = expectation (eq. 7)"
-                if c.critic_loss == "categorical" else "scalar Q, MSE")
-        out = {"backbone": c.critic, "loss": c.critic_loss, "n_step": c.n_step, "ensemble": c.critic_ensemble,
-               "head": head}
+        head = (
+            f"categorical over {c.num_atoms} atoms in [{self.v_min:g}, {self.v_max:g}], Q = expectation (eq. 7)"
+            if c.critic_loss == "categorical"
+            else "scalar Q, MSE"
+        )
+        out = {
+            "backbone": c.critic,
+            "loss": c.critic_loss,
+            "n_step": c.n_step,
+            "ensemble": c.critic_ensemble,
+            "head": head,
+        }
         if in_sample:
-            out["value"] = ("V(s): the critic's backbone with one scalar output, expectile regression on "
-                            "Q_target of dataset actions" + (
-                                "; not categorical, offset by the support's centre (where Q starts)"
-                                if c.critic_loss == "categorical" else ""))
+            out["value"] = (
+                "V(s): the critic's backbone with one scalar output, expectile regression on "
+                "Q_target of dataset actions"
+                + (
+                    "; not categorical, offset by the support's centre (where Q starts)"
+                    if c.critic_loss == "categorical"
+                    else ""
+                )
+            )
             out["target"] = "G^(n) + gamma^n V(s_{t+n}) (in-sample)"
         else:
             out["target"] = "G^(n) + gamma^n Q_target(s_{t+n}, a'), a' drawn as the family's choices say"
@@ -67,8 +80,10 @@ class Critic:
         if self.cfg.critic_ensemble == 1:
             return self.q(params, obs, actions, agg)
         single = make_critic(self.cfg, ensemble=1)
-        outs = [single.apply({"params": jax.tree_util.tree_map(lambda p, i=i: p[i], params)}, obs, actions)
-                for i in range(self.cfg.critic_ensemble)]
+        outs = [
+            single.apply({"params": jax.tree_util.tree_map(lambda p, i=i: p[i], params)}, obs, actions)
+            for i in range(self.cfg.critic_ensemble)
+        ]
         return _aggregate(self._members(jnp.stack(outs)), agg)
 
     def loss(self, params, obs, actions, y):

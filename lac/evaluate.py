@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import warnings
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -50,8 +50,17 @@ def fix_action_space(env):
             box.seed(int(seed))
         return cls.reset(self, *args, seed=seed, **kwargs)
 
-    base.__class__ = type(cls.__name__, (cls,), {"action_space": box, "reset": reset, "_lac_fixed_action_space": True,
-                                                 "__module__": cls.__module__, "__qualname__": cls.__qualname__})
+    base.__class__ = type(
+        cls.__name__,
+        (cls,),
+        {
+            "action_space": box,
+            "reset": reset,
+            "_lac_fixed_action_space": True,
+            "__module__": cls.__module__,
+            "__qualname__": cls.__qualname__,
+        },
+    )
     return env
 
 
@@ -73,8 +82,9 @@ def success_of(info: dict) -> float | None:
     return None
 
 
-def evaluate(act: Callable[[np.ndarray], np.ndarray], env_or_id, episodes: int = 50, seed: int = 0,
-             progress: bool = False) -> dict:
+def evaluate(
+    act: Callable[[np.ndarray], np.ndarray], env_or_id, episodes: int = 50, seed: int = 0, progress: bool = False
+) -> dict:
     """Run ``episodes`` episodes with ``act(obs) -> action``; report success rate, return and length.
 
     Actions are clipped to the environment's action Box. ``success`` is None when the environment

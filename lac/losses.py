@@ -46,8 +46,9 @@ def critic_mse(q: jnp.ndarray, y: jnp.ndarray) -> jnp.ndarray:
     return jnp.mean((q - y) ** 2)
 
 
-def actor_dpg_bc(q: jnp.ndarray, actions_pi: jnp.ndarray, actions_data: jnp.ndarray, alpha: float,
-                 form: str) -> tuple[jnp.ndarray, dict]:
+def actor_dpg_bc(
+    q: jnp.ndarray, actions_pi: jnp.ndarray, actions_data: jnp.ndarray, alpha: float, form: str
+) -> tuple[jnp.ndarray, dict]:
     """Deterministic policy gradient with a BC term (eq. 5), in one of three forms.
 
     fql:    -mean(Q) + alpha * mean((pi(s) - a)^2)        (mean over batch and action dims)
@@ -74,4 +75,4 @@ def polyak(target, online, tau: float):
 
 def expectile(diff: jnp.ndarray, tau: float) -> jnp.ndarray:
     """IQL's asymmetric square |tau - 1(diff < 0)| * diff^2, with diff = Q(s, a) - V(s)."""
-    return jnp.where(diff > 0, tau, 1.0 - tau) * diff ** 2
+    return jnp.where(diff > 0, tau, 1.0 - tau) * diff**2

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import flax.linen as nn
 import jax
@@ -100,8 +100,9 @@ def make_critic(cfg, outputs: int | None = None, ensemble: int | None = None) ->
     ensemble = cfg.critic_ensemble if ensemble is None else ensemble
     if ensemble == 1:
         return module(*args)
-    stacked = nn.vmap(module, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None,
-                      out_axes=0, axis_size=ensemble)
+    stacked = nn.vmap(
+        module, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=0, axis_size=ensemble
+    )
     return stacked(*args)
 
 

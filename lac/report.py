@@ -43,8 +43,16 @@ def reproduce_command(cfg: Config, run_dir: Path) -> str:
 
 
 # Fields that do not change what a run learns: runs that differ only in these are seeds of one configuration.
-_NOT_CONFIGURATION = {"seed", "steps", "progress", "data_dir", "generate_data", "log_every", "checkpoint_every",
-                      "keep_checkpoints"}
+_NOT_CONFIGURATION = {
+    "seed",
+    "steps",
+    "progress",
+    "data_dir",
+    "generate_data",
+    "log_every",
+    "checkpoint_every",
+    "keep_checkpoints",
+}
 
 
 def _as_planned(cfg: Config) -> Config:
@@ -65,9 +73,12 @@ def configuration_key(cfg: Config) -> str:
 def method_label(cfg: Config) -> str:
     """The preset plus every learning field that differs from it (what a table column is)."""
     base, cfg = _preset_config(cfg), _as_planned(cfg)
-    diffs = [f"{f.name}={getattr(cfg, f.name)}" for f in dataclasses.fields(Config)
-             if f.name not in _NOT_CONFIGURATION | {"env", "preset", "eval_every", "eval_episodes"}
-             and getattr(cfg, f.name) != getattr(base, f.name)]
+    diffs = [
+        f"{f.name}={getattr(cfg, f.name)}"
+        for f in dataclasses.fields(Config)
+        if f.name not in _NOT_CONFIGURATION | {"env", "preset", "eval_every", "eval_episodes"}
+        and getattr(cfg, f.name) != getattr(base, f.name)
+    ]
     return cfg.preset + (f" ({', '.join(diffs)})" if diffs else "")
 
 
@@ -79,8 +90,9 @@ LAST_LOGS = 5
 def _last_logs(metrics: list[dict]) -> dict:
     """The mean of each diagnostic over the last ``LAST_LOGS`` logged rows (one log is noisy)."""
     tail = metrics[-LAST_LOGS:]
-    return {k: (sum(m[k] for m in tail) / len(tail) if tail and all(k in m for m in tail) else None)
-            for k in DIAGNOSTICS}
+    return {
+        k: (sum(m[k] for m in tail) / len(tail) if tail and all(k in m for m in tail) else None) for k in DIAGNOSTICS
+    }
 
 
 def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[dict]:
@@ -165,14 +177,17 @@ def seed_means(rows: list[dict], at=(10_000, 20_000)) -> list[dict]:
     for members in groups.values():
         first = members[0]
         done = all(m["steps_done"] >= m["steps_planned"] for m in members)
-        out.append({
-            "runs": [m["run"] for m in members],
-            "seeds": [m["seed"] for m in members],
-            "configuration": (f"{first['preset']} ({first['critic']}), {_support_cell(first)}, "
-                              f"{_objective(first)}"),
-            "success_at": {str(s): _mean([m["success_at"][str(s)] for m in members]) for s in at},
-            "score": _mean([m["score"] for m in members]) if done else None,
-        })
+        out.append(
+            {
+                "runs": [m["run"] for m in members],
+                "seeds": [m["seed"] for m in members],
+                "configuration": (
+                    f"{first['preset']} ({first['critic']}), {_support_cell(first)}, {_objective(first)}"
+                ),
+                "success_at": {str(s): _mean([m["success_at"][str(s)] for m in members]) for s in at},
+                "score": _mean([m["score"] for m in members]) if done else None,
+            }
+        )
     return out
 
 
@@ -203,12 +218,22 @@ def _pct(v) -> str:
 
 
 def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
-    head = ["run", "preset", "critic", "support [v_min, v_max]", "actor loss (alpha)", "seed", "steps"] + \
-           [f"success @{s // 1000}K" for s in at] + ["score (last 3)", "return (last 3)"]
+    head = (
+        ["run", "preset", "critic", "support [v_min, v_max]", "actor loss (alpha)", "seed", "steps"]
+        + [f"success @{s // 1000}K" for s in at]
+        + ["score (last 3)", "return (last 3)"]
+    )
     out = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
     for r in rows:
-        cells = [r["run"], r["preset"], r["critic"], _support_cell(r), _objective(r), str(r["seed"]),
-                 f"{r['steps_done']}/{r['steps_planned']}" if r.get("started", True) else "not started"]
+        cells = [
+            r["run"],
+            r["preset"],
+            r["critic"],
+            _support_cell(r),
+            _objective(r),
+            str(r["seed"]),
+            f"{r['steps_done']}/{r['steps_planned']}" if r.get("started", True) else "not started",
+        ]
         cells += ["—" if r["success_at"][str(s)] is None else f"{r['success_at'][str(s)]:.0f}%" for s in at]
         if r["score"] is None:
             cells.append("—")
@@ -219,8 +244,10 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
         cells.append("—" if r["return_mean"] is None else f"{r['return_mean']:.1f}")
         out.append("| " + " | ".join(cells) + " |")
     out.append("")
-    out.append("Success: % of the evaluation episodes (50 unless the run says otherwise); score: mean of the last "
-               "three evaluations (Appendix B), or of all when a run has fewer.")
+    out.append(
+        "Success: % of the evaluation episodes (50 unless the run says otherwise); score: mean of the last "
+        "three evaluations (Appendix B), or of all when a run has fewer."
+    )
     out.append("")
     means = seed_means(rows, at)
     if any(len(g["runs"]) > 1 for g in means):
@@ -233,9 +260,11 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
             cells.append(_pct(g["score"]))
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
-    out.append(f"Critic and actor at the end of each run (mean of the last {LAST_LOGS} logs): Q and the n-step "
-               "target on dataset actions, the critic's loss, the actor's mean squared distance to the dataset "
-               "actions, and the two terms of its loss:")
+    out.append(
+        f"Critic and actor at the end of each run (mean of the last {LAST_LOGS} logs): Q and the n-step "
+        "target on dataset actions, the critic's loss, the actor's mean squared distance to the dataset "
+        "actions, and the two terms of its loss:"
+    )
     out.append("")
     out += ["| run | " + " | ".join(DIAGNOSTICS) + " |", "|" + " --- |" * (len(DIAGNOSTICS) + 1)]
     for r in rows:
@@ -275,5 +304,13 @@ def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
     return Path(out)
 
 
-__all__ = ["collect", "configuration_key", "markdown", "method_label", "plot", "reproduce_command", "seed_means",
-           "seed_label"]
+__all__ = [
+    "collect",
+    "configuration_key",
+    "markdown",
+    "method_label",
+    "plot",
+    "reproduce_command",
+    "seed_label",
+    "seed_means",
+]

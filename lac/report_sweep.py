@@ -41,8 +41,11 @@ def seed_stats(values: list[float]) -> dict:
     import numpy as np
 
     a = np.asarray(values, float)
-    return {"mean": float(a.mean()), "std": float(a.std(ddof=0)), "n": int(len(a))} if len(a) else \
-        {"mean": None, "std": None, "n": 0}
+    return (
+        {"mean": float(a.mean()), "std": float(a.std(ddof=0)), "n": len(a)}
+        if len(a)
+        else {"mean": None, "std": None, "n": 0}
+    )
 
 
 def sweep_tables(rows: list[dict]) -> dict:
@@ -60,11 +63,15 @@ def sweep_tables(rows: list[dict]) -> dict:
             finished = [r for r in members if r["steps_done"] >= r["steps_planned"]]
             scored = [r for r in finished if r["score"] is not None]
             cells[(env, task, m)] = {
-                **seed_stats([r["score"] for r in scored]), "seeds": len(members), "finished": len(finished),
+                **seed_stats([r["score"] for r in scored]),
+                "seeds": len(members),
+                "finished": len(finished),
                 "per_seed": {str(r["seed"]): (r["score"] if r in finished else None) for r in members},
                 "unfinished": {str(r["seed"]): r["steps_done"] for r in members if r not in finished},
                 "not_started": [str(r["seed"]) for r in members if not r.get("started", True)],
-                "mean_return": seed_stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])["mean"],
+                "mean_return": seed_stats([r["return_mean"] for r in finished if r.get("return_mean") is not None])[
+                    "mean"
+                ],
             }
     envs = list(dict.fromkeys(e for e, _ in tasks))
     env_means, env_std = {}, {}
@@ -77,7 +84,9 @@ def sweep_tables(rows: list[dict]) -> dict:
                 # the spread over seeds of each seed's mean over the tasks (seeds finished on every task)
                 seeds = set.intersection(*({k for k, v in c["per_seed"].items() if v is not None} for c in here))
                 if seeds:
-                    env_std[(env, m)] = seed_stats([sum(c["per_seed"][k] for c in here) / len(here) for k in seeds])["std"]
+                    env_std[(env, m)] = seed_stats([sum(c["per_seed"][k] for c in here) / len(here) for k in seeds])[
+                        "std"
+                    ]
     return {"methods": methods, "tasks": tasks, "cells": cells, "env_means": env_means, "env_std": env_std}
 
 
@@ -112,16 +121,24 @@ def _cell_text(c: dict | None, bold: bool = False) -> str:
 def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
     t = sweep_tables(rows)
     methods, tasks, cells = t["methods"], t["tasks"], t["cells"]
-    out = ["Table 2 shape: score (success %, mean of the last three evaluations) as mean ± std over seeds; "
-           "best per row in bold; runs that have not reached their planned steps are left out and counted.", ""]
+    out = [
+        "Table 2 shape: score (success %, mean of the last three evaluations) as mean ± std over seeds; "
+        "best per row in bold; runs that have not reached their planned steps are left out and counted.",
+        "",
+    ]
     out += ["| environment | task | " + " | ".join(methods) + " |", "|" + " --- |" * (len(methods) + 2)]
     for env in dict.fromkeys(e for e, _ in tasks):
         for e, task in (x for x in tasks if x[0] == env):
             means = [cells.get((e, task, m), {}).get("mean") for m in methods]
             best = max((v for v in means if v is not None), default=None)
-            out.append(f"| {e} | {task} | " + " | ".join(
-                _cell_text(cells.get((e, task, m)), bold=best is not None and means[i] == best and len(methods) > 1)
-                for i, m in enumerate(methods)) + " |")
+            out.append(
+                f"| {e} | {task} | "
+                + " | ".join(
+                    _cell_text(cells.get((e, task, m)), bold=best is not None and means[i] == best and len(methods) > 1)
+                    for i, m in enumerate(methods)
+                )
+                + " |"
+            )
         if sum(1 for x in tasks if x[0] == env) > 1:
             out.append(f"| {env} | **mean** | " + " | ".join(_env_text(t, env, m) for m in methods) + " |")
     out.append("")
@@ -138,11 +155,17 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
                 delta = "" if m == ref or c["mean"] is None or base is None else f"{c['mean'] - base:+.1f}"
                 out.append(f"| {e} | {task} | {m} | {_cell_text(c)} | {delta} |")
         out.append("")
-    out += ["Per seed (score %; a run short of its planned steps shows `step N`, one not begun `not started`; mean return of the last three "
-            "evaluations, over finished seeds):", ""]
+    out += [
+        "Per seed (score %; a run short of its planned steps shows `step N`, one not begun `not started`; "
+        "mean return of the last three "
+        "evaluations, over finished seeds):",
+        "",
+    ]
     seeds = sorted({s for c in cells.values() for s in c["per_seed"]}, key=int)
-    out += ["| environment | task | configuration | " + " | ".join(f"seed {s}" for s in seeds) +
-            " | mean return |", "|" + " --- |" * (len(seeds) + 4)]
+    out += [
+        "| environment | task | configuration | " + " | ".join(f"seed {s}" for s in seeds) + " | mean return |",
+        "|" + " --- |" * (len(seeds) + 4),
+    ]
     for (e, task, m), c in cells.items():
         vals = []
         for s in seeds:
@@ -199,7 +222,7 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
                 std.append(np.std(v))
                 counts.append(len(v))
             mean, std = np.array(mean), np.array(std)
-            line, = ax.plot(steps, mean, "o-", label=f"{m} ({seed_label(counts)})")
+            (line,) = ax.plot(steps, mean, "o-", label=f"{m} ({seed_label(counts)})")
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
         ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=f"{env} {task}")
         ax.grid(alpha=0.3)

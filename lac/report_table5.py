@@ -5,10 +5,20 @@ from __future__ import annotations
 from lac.report_sweep import env_task, seed_stats
 
 # Table 5: each family's original-critic preset and its LAC-critic preset.
-TABLE5_PAIRS = {"deterministic": ("td3bc", "lac-s"), "fql": ("fql", "fql+lac"), "fawac": ("fawac", "fawac+lac"),
-                "idql": ("idql", "idql+lac"), "cac": ("cac", "cac+lac")}
-FAMILY_TITLE = {"deterministic": "TD3+BC (deterministic)", "fql": "FQL (distilled flow)", "fawac": "FAWAC (flow)",
-                "idql": "IDQL (diffusion)", "cac": "CAC (consistency)"}
+TABLE5_PAIRS = {
+    "deterministic": ("td3bc", "lac-s"),
+    "fql": ("fql", "fql+lac"),
+    "fawac": ("fawac", "fawac+lac"),
+    "idql": ("idql", "idql+lac"),
+    "cac": ("cac", "cac+lac"),
+}
+FAMILY_TITLE = {
+    "deterministic": "TD3+BC (deterministic)",
+    "fql": "FQL (distilled flow)",
+    "fawac": "FAWAC (flow)",
+    "idql": "IDQL (diffusion)",
+    "cac": "CAC (consistency)",
+}
 
 
 def table5(rows: list[dict]) -> list[dict]:
@@ -27,7 +37,7 @@ def table5(rows: list[dict]) -> list[dict]:
 
 def _variant(row: dict) -> str:
     """The overrides a run has beyond its preset: its method label without the preset ("" for none)."""
-    return row.get("method", row["preset"])[len(row["preset"]):].strip()
+    return row.get("method", row["preset"])[len(row["preset"]) :].strip()
 
 
 def _pair(here: list[dict], own: str, lac: str, variant: str) -> dict | None:
@@ -37,9 +47,14 @@ def _pair(here: list[dict], own: str, lac: str, variant: str) -> dict | None:
         members = [r for r in here if r["preset"] == preset and _variant(r) == variant]
         done = [r for r in members if r["steps_done"] >= r["steps_planned"] and r["score"] is not None]
         returns = [r["return_mean"] for r in done if r.get("return_mean") is not None]
-        cells[side] = {"preset": preset, **seed_stats([r["score"] for r in done]), "seeds": len(members),
-                       "started": sum(r.get("started", True) for r in members),
-                       "return_mean": seed_stats(returns)["mean"], "commands": [r["command"] for r in members]}
+        cells[side] = {
+            "preset": preset,
+            **seed_stats([r["score"] for r in done]),
+            "seeds": len(members),
+            "started": sum(r.get("started", True) for r in members),
+            "return_mean": seed_stats(returns)["mean"],
+            "commands": [r["command"] for r in members],
+        }
     if not (cells["baseline"]["seeds"] or cells["lac_critic"]["seeds"]):
         return None
     a, b = cells["baseline"]["mean"], cells["lac_critic"]["mean"]
@@ -59,14 +74,20 @@ def table5_markdown(rows: list[dict]) -> str:
         ret = "" if c["return_mean"] is None else f", return {c['return_mean']:.1f}"
         return f"{c['mean']:.1f} ± {c['std']:.1f} (n={c['n']}{ret})"
 
-    out = ["Table 5 shape: each family with its original critic and with the LAC critic (same actor and "
-           "objective); success % (mean of the last three evaluations) as mean ± std over finished seeds.", "",
-           "| environment | task | method | baseline | + LAC critic | gain |", "| --- | --- | --- | --- | --- | --- |"]
+    out = [
+        "Table 5 shape: each family with its original critic and with the LAC critic (same actor and "
+        "objective); success % (mean of the last three evaluations) as mean ± std over finished seeds.",
+        "",
+        "| environment | task | method | baseline | + LAC critic | gain |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for r in t:
         gain = "" if r["gain"] is None else (f"**{r['gain']:+.1f}**" if r["gain"] > 0 else f"{r['gain']:+.1f}")
         method = FAMILY_TITLE[r["family"]] + (f" {r['variant']}" if r["variant"] else "")
-        out.append(f"| {r['environment']} | {r['task']} | {method} | {cell(r['baseline'])} | "
-                   f"{cell(r['lac_critic'])} | {gain} |")
+        out.append(
+            f"| {r['environment']} | {r['task']} | {method} | {cell(r['baseline'])} | "
+            f"{cell(r['lac_critic'])} | {gain} |"
+        )
     out += ["", "Reproduce:", ""]
     out += [f"    {c}" for r in t for side in ("baseline", "lac_critic") for c in r[side]["commands"]]
     return "\n".join(out) + "\n"

@@ -37,12 +37,23 @@ from pathlib import Path
 
 from lac.atomic import atomic_write_text
 from lac.errors import UserError
-from lac.sweep_cell import (BUSY_EXIT, CONFLICT_EXIT, _learning, _with_defaults, cell_command, cell_conflicts,
-                            current_step, main, run_state, sweep_id, thread_env)
+from lac.sweep_cell import (
+    BUSY_EXIT,
+    CONFLICT_EXIT,
+    _learning,
+    _with_defaults,
+    cell_command,
+    cell_conflicts,
+    current_step,
+    main,
+    run_state,
+    sweep_id,
+    thread_env,
+)
 from lac.sweep_spec import Cell, SweepSpecError, expand, read_spec
 
-
 # ---- the sweep directory ---------------------------------------------------------------------
+
 
 def prepare(spec_path, sweep_dir) -> tuple[list[Cell], dict]:
     """Validate the spec and write (or check) the sweep directory; return the cells and the spec."""
@@ -55,17 +66,30 @@ def prepare(spec_path, sweep_dir) -> tuple[list[Cell], dict]:
         old = {c["name"]: c["config"] for c in before["cells"]}
         # Only a started run is bound to its configuration; a field added to Config since the record
         # was written counts as its default (what the run had implicitly).
-        changed = [c.name for c in cells if c.name in old and run_state(sweep_dir / "runs" / c.name, 0) != "new"
-                   and _learning(_with_defaults(old[c.name])) != _learning(c.config)]
+        changed = [
+            c.name
+            for c in cells
+            if c.name in old
+            and run_state(sweep_dir / "runs" / c.name, 0) != "new"
+            and _learning(_with_defaults(old[c.name])) != _learning(c.config)
+        ]
         if changed:
-            raise SweepSpecError(f"{sweep_dir} was started with a different configuration for {changed[:3]}; "
-                                 f"use a new sweep directory (only steps, evaluation, logging, checkpoint and data_dir "
-                                 f"settings may change)")
+            raise SweepSpecError(
+                f"{sweep_dir} was started with a different configuration for {changed[:3]}; "
+                f"use a new sweep directory (only steps, evaluation, logging, checkpoint and data_dir "
+                f"settings may change)"
+            )
     (sweep_dir / "runs").mkdir(parents=True, exist_ok=True)
     (sweep_dir / "logs").mkdir(exist_ok=True)
     atomic_write_text(sweep_dir / "spec.toml", text)
-    atomic_write_text(record, json.dumps({"id": before.get("id") or uuid.uuid4().hex, "spec": spec,
-                                          "cells": [dataclasses.asdict(c) for c in cells]}, indent=2) + "\n")
+    atomic_write_text(
+        record,
+        json.dumps(
+            {"id": before.get("id") or uuid.uuid4().hex, "spec": spec, "cells": [dataclasses.asdict(c) for c in cells]},
+            indent=2,
+        )
+        + "\n",
+    )
     return cells, spec
 
 
@@ -78,6 +102,7 @@ def _last_error(log: Path) -> str:
 
 
 # ---- the driver ------------------------------------------------------------------------------
+
 
 class _View:
     """Live view: one bar over the sweep's gradient steps (its ETA is the sweep's), counts in the postfix."""
@@ -109,8 +134,10 @@ class _View:
                     speeds.append(f"{c.name} {step} ({(step - s0) / (now - t0):.1f}/s)")
         self.bar.n = min(done_steps, self.total)
         counts = {k: sum(1 for v in state.values() if v == k) for k in ("queued", "running", "done", "failed")}
-        self.bar.set_postfix_str(" ".join(f"{k} {v}" for k, v in counts.items()) +
-                                 (" | " + "; ".join(speeds) if speeds else ""), refresh=False)
+        self.bar.set_postfix_str(
+            " ".join(f"{k} {v}" for k, v in counts.items()) + (" | " + "; ".join(speeds) if speeds else ""),
+            refresh=False,
+        )
         self.bar.refresh()
 
     def write(self, msg: str, log=print) -> None:
@@ -128,9 +155,18 @@ def _read_status(sweep_dir: Path) -> dict:
         return {}
 
 
-def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = None, cpus_per_run: int | None = None,
-              gpus_per_run: float = 0.0, address: str | None = None, progress: bool = True, poll: float = 1.0,
-              log=print) -> dict:
+def run_sweep(
+    spec_path,
+    sweep_dir,
+    engine: str = "local",
+    jobs: int | None = None,
+    cpus_per_run: int | None = None,
+    gpus_per_run: float = 0.0,
+    address: str | None = None,
+    progress: bool = True,
+    poll: float = 1.0,
+    log=print,
+) -> dict:
     """Run every unfinished cell; return ``{"done": [...], "failed": {name: error}, "skipped": [...]}``."""
     if engine not in ("local", "ray"):
         raise UserError(f"unknown engine {engine!r}; choose local or ray")
@@ -145,8 +181,10 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
         finished = run_state(run_dir, c.config["steps"]) == "done" and not cell_conflicts(run_dir, c.config, ident)
         state[c.name] = "done" if finished else "queued"
     skipped = [n for n, s in state.items() if s == "done"]
-    log(f"sweep {sweep_dir}: {len(cells)} runs, {len(skipped)} already finished, "
-        f"{len(cells) - len(skipped)} to run on the {engine} engine")
+    log(
+        f"sweep {sweep_dir}: {len(cells)} runs, {len(skipped)} already finished, "
+        f"{len(cells) - len(skipped)} to run on the {engine} engine"
+    )
     view = _View(cells, sweep_dir, progress)
     attempts = {c.name: 0 for c in cells}
     failed: dict[str, str] = {}
@@ -166,14 +204,18 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
             failed.pop(name, None)
             again = False
         else:
-            error = "busy: trained by another process" if rc == BUSY_EXIT else \
-                _last_error(sweep_dir / "logs" / f"{name}.log")
+            error = (
+                "busy: trained by another process"
+                if rc == BUSY_EXIT
+                else _last_error(sweep_dir / "logs" / f"{name}.log")
+            )
             failed[name] = error
             entry.update(state="failed", error=error, exit_code=rc)
             again = rc not in (BUSY_EXIT, CONFLICT_EXIT) and attempts[name] <= retries
             state[name] = "queued" if again else "failed"
-            view.write(f"failed {name} (attempt {attempts[name]}, exit {rc}): {error}"
-                       + ("; retrying" if again else ""), log)
+            view.write(
+                f"failed {name} (attempt {attempts[name]}, exit {rc}): {error}" + ("; retrying" if again else ""), log
+            )
         atomic_write_text(sweep_dir / "status.json", json.dumps(status, indent=2) + "\n")
         return again
 
@@ -186,10 +228,11 @@ def run_sweep(spec_path, sweep_dir, engine: str = "local", jobs: int | None = No
     finally:
         view.close()
     done = [n for n, s in state.items() if s == "done"]
-    result = {"done": done, "failed": {n: failed[n] for n, s in state.items() if s == "failed"},
-              "skipped": skipped}
-    log(f"sweep {sweep_dir}: {len(done)}/{len(cells)} runs done"
-        + (f", {len(result['failed'])} failed:" if result["failed"] else ""))
+    result = {"done": done, "failed": {n: failed[n] for n, s in state.items() if s == "failed"}, "skipped": skipped}
+    log(
+        f"sweep {sweep_dir}: {len(done)}/{len(cells)} runs done"
+        + (f", {len(result['failed'])} failed:" if result["failed"] else "")
+    )
     for n, err in result["failed"].items():
         log(f"  {n}: {err} (log: {sweep_dir / 'logs' / (n + '.log')})")
     return result
@@ -243,10 +286,15 @@ def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, 
                 if state[name] == "queued" and name not in running:
                     slot = free.pop(0)
                     attempts[name] += 1
-                    logf = open(sweep_dir / "logs" / f"{name}.log", "a")
+                    logf = open(sweep_dir / "logs" / f"{name}.log", "a")  # noqa: SIM115 - the run's, closed when it ends
                     env = {**os.environ, **thread_env(len(slots[slot])), "LAC_SWEEP_ENGINE": "local"}
-                    proc = subprocess.Popen(cell_command(sweep_dir, name, slots[slot], parent=os.getpid()),
-                                            stdout=logf, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+                    proc = subprocess.Popen(
+                        cell_command(sweep_dir, name, slots[slot], parent=os.getpid()),
+                        stdout=logf,
+                        stderr=subprocess.STDOUT,
+                        env=env,
+                        start_new_session=True,
+                    )
                     running[name] = (proc, slot, logf)
                     state[name] = "running"
             for name, (proc, slot, logf) in list(running.items()):
@@ -270,8 +318,12 @@ def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, 
 def _ray_task(sweep_dir: str, name: str, env: dict) -> int:
     """One cell inside a Ray worker: the same ``_cell`` process, its output in the sweep's log."""
     with open(Path(sweep_dir) / "logs" / f"{name}.log", "a") as logf:
-        return subprocess.run(cell_command(sweep_dir, name, parent=os.getpid()), stdout=logf, stderr=subprocess.STDOUT,
-                              env={**os.environ, **env}).returncode
+        return subprocess.run(
+            cell_command(sweep_dir, name, parent=os.getpid()),
+            stdout=logf,
+            stderr=subprocess.STDOUT,
+            env={**os.environ, **env},
+        ).returncode
 
 
 def _ray(cells, sweep_dir, state, attempts, finish, view, cpus_per_run, gpus_per_run, address, poll) -> None:

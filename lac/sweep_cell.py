@@ -7,6 +7,7 @@ run at once), refuses a run of another configuration, and trains, resumes or ski
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import errno
 import fcntl
@@ -26,6 +27,7 @@ CONFLICT_EXIT = 65  # the run directory holds a run of another configuration (a 
 
 # ---- the sweep record and a cell's run directory ---------------------------------------------
 
+
 def _with_defaults(cfg: dict) -> dict:
     from lac.config import Config
 
@@ -40,8 +42,9 @@ def _learning(cfg: dict) -> dict:
     return {k: v for k, v in cfg.items() if k not in RESUME_SETTINGS}
 
 
-def config_conflicts(cell_config: dict, saved: dict, history: list | None = None,
-                     sweep_id: str | None = None) -> list[str]:
+def config_conflicts(
+    cell_config: dict, saved: dict, history: list | None = None, sweep_id: str | None = None
+) -> list[str]:
     """The learning fields in which a started run's saved config differs from its cell's (a copied or edited
     run directory). A cell's unset CAC horizon is resolved by its run when it starts (to its steps then):
     a saved horizon matches it if it equals the cell's steps, or if this sweep started the run (its steps
@@ -50,8 +53,12 @@ def config_conflicts(cell_config: dict, saved: dict, history: list | None = None
     if want.get("consistency_horizon") is None:
         horizon = have.get("consistency_horizon")
         origin = history[0] if history and history[0].get("from_step") == 0 else None
-        if horizon is None or horizon == cell_config.get("steps") or origin is None \
-                or origin.get("sweep_id") == sweep_id:
+        if (
+            horizon is None
+            or horizon == cell_config.get("steps")
+            or origin is None
+            or origin.get("sweep_id") == sweep_id
+        ):
             want.pop("consistency_horizon", None)
             have.pop("consistency_horizon", None)
     return sorted(k for k in set(want) | set(have) if want.get(k) != have.get(k))
@@ -119,14 +126,20 @@ def current_step(run_dir: Path) -> int:
 
 # ---- the cell's process ----------------------------------------------------------------------
 
+
 def thread_env(cores: int) -> dict:
     """Environment for a run limited to ``cores`` threads (XLA, BLAS, OpenMP)."""
     n = str(max(1, int(cores)))
     flags = os.environ.get("XLA_FLAGS", "")
     if int(n) == 1 and "xla_cpu_multi_thread_eigen" not in flags:
         flags = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
-    return {"OMP_NUM_THREADS": n, "OPENBLAS_NUM_THREADS": n, "MKL_NUM_THREADS": n, "XLA_FLAGS": flags,
-            "TF_NUM_INTRAOP_THREADS": n}
+    return {
+        "OMP_NUM_THREADS": n,
+        "OPENBLAS_NUM_THREADS": n,
+        "MKL_NUM_THREADS": n,
+        "XLA_FLAGS": flags,
+        "TF_NUM_INTRAOP_THREADS": n,
+    }
 
 
 def keep_niceness() -> None:
@@ -153,10 +166,8 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     """Train (or resume, or skip) one cell; the exit code of the ``_cell`` process."""
     keep_niceness()
     if cpus:
-        try:
+        with contextlib.suppress(AttributeError, OSError):
             os.sched_setaffinity(0, set(cpus))
-        except (AttributeError, OSError):
-            pass
     sweep_dir = Path(sweep_dir)
     record = read_record(sweep_dir)
     cell = next((Cell(c["name"], c["config"]) for c in record["cells"] if c["name"] == name), None)
@@ -165,7 +176,7 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
         return 2
     run_dir = sweep_dir / "runs" / name
     run_dir.mkdir(parents=True, exist_ok=True)
-    lock = open(run_dir / ".lock", "w")
+    lock = open(run_dir / ".lock", "w")  # noqa: SIM115 - held (with its flock) for the whole run
     try:
         fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
@@ -178,9 +189,11 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     ident = record.get("id")
     conflicts = cell_conflicts(run_dir, cell.config, ident)
     if conflicts:
-        print(f"error: {run_dir} holds a run that differs from this cell in {', '.join(conflicts[:4])}; the sweep "
-              f"neither resumes it nor counts it as this cell. Move the directory away and run the sweep again",
-              file=sys.stderr)
+        print(
+            f"error: {run_dir} holds a run that differs from this cell in {', '.join(conflicts[:4])}; the sweep "
+            f"neither resumes it nor counts it as this cell. Move the directory away and run the sweep again",
+            file=sys.stderr,
+        )
         return CONFLICT_EXIT
     state = run_state(run_dir, cfg.steps)
     if state == "done":

@@ -30,6 +30,7 @@ class Cell:
 
 # ---- spec ------------------------------------------------------------------------------------
 
+
 def read_spec(path) -> tuple[dict, str]:
     path = Path(path)
     try:
@@ -101,15 +102,14 @@ def expand(spec: dict) -> list[Cell]:
     from lac.data.names import parse
 
     own_data = "dataset" in fixed or "dataset" in grid  # envs are then only the runs' names
-    for env in ([] if own_data else envs):
+    for env in [] if own_data else envs:
         try:
             parse(env)
         except UserError as e:
             raise SweepSpecError(f"envs: {e}") from None
     combos = list(itertools.product(*grid.values())) if grid else [()]
     if not (envs and presets and seeds and combos):
-        raise SweepSpecError(f"the cross product is empty (envs {envs}, presets {presets}, seeds {seeds}, "
-                             f"grid {grid})")
+        raise SweepSpecError(f"the cross product is empty (envs {envs}, presets {presets}, seeds {seeds}, grid {grid})")
     cells, seen = [], {}
     for env, preset, combo, variant, seed in itertools.product(envs, presets, combos, variants, seeds):
         over = {**dict(zip(grid, combo)), **variant}

@@ -49,7 +49,7 @@ class Run:
     metadata: dict
 
     @classmethod
-    def build(cls, cfg: Config, make_env: bool = True) -> "Run":
+    def build(cls, cfg: Config, make_env: bool = True) -> Run:
         if cfg.dataset is not None:
             from lac.data.own import load_own
 
@@ -57,8 +57,9 @@ class Run:
             env_id, num_subtasks, spaces = info["env_id"], 1, (info["observation_space"], info["action_space"])
         else:
             name = parse(cfg.env)
-            env, train_ds, _ = load_singletask(cfg.env, cfg.data_dir, generate_missing=cfg.generate_data,
-                                               make_env=make_env)
+            env, train_ds, _ = load_singletask(
+                cfg.env, cfg.data_dir, generate_missing=cfg.generate_data, make_env=make_env
+            )
             env_id, num_subtasks = name.env_id, name.num_subtasks
             spaces = (box_dict(env.observation_space), box_dict(env.action_space)) if env is not None else (None, None)
         st = train_ds.stats()
@@ -184,15 +185,28 @@ def training_segment(run_dir: Path, start: int) -> dict:
     """Where and how one start or resume of a run trained: a run's metadata keeps one entry per segment
     (``engine`` and ``sweep_id``: the sweep engine and sweep directory that launched it, as ``lac sweep`` sets
     ``LAC_SWEEP_ENGINE`` and ``LAC_SWEEP_ID``; None otherwise)."""
-    return {"from_step": int(start), "run_dir": str(Path(run_dir).resolve()), "host": socket.gethostname(),
-            "engine": os.environ.get("LAC_SWEEP_ENGINE") or None, "sweep_id": os.environ.get("LAC_SWEEP_ID") or None,
-            "lac_version": __version__,
-            "device": str(jax.devices()[0]), "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    return {
+        "from_step": int(start),
+        "run_dir": str(Path(run_dir).resolve()),
+        "host": socket.gethostname(),
+        "engine": os.environ.get("LAC_SWEEP_ENGINE") or None,
+        "sweep_id": os.environ.get("LAC_SWEEP_ID") or None,
+        "lac_version": __version__,
+        "device": str(jax.devices()[0]),
+        "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
 
 
-def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: bool = False,
-          steps: int | None = None, progress: bool | None = None, log=print,
-          checkpoint_file: str | Path | None = None, settings: dict | None = None) -> dict:
+def train(
+    cfg: Config | None = None,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    steps: int | None = None,
+    progress: bool | None = None,
+    log=print,
+    checkpoint_file: str | Path | None = None,
+    settings: dict | None = None,
+) -> dict:
     """Train a new run from ``cfg``, or resume ``run_dir`` (its saved config; ``steps`` may extend it).
 
     ``settings``: other fields of ``RESUME_SETTINGS`` to change on resume (evaluation, logging, checkpoints).
@@ -217,8 +231,9 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
     ckpt_dir = run_dir / "checkpoints"
     if not resume and (run_dir / "config.json").exists():
-        raise RunDirError(f"{run_dir} already holds a run; continue it with --resume {run_dir} "
-                          f"or pick another --run-dir")
+        raise RunDirError(
+            f"{run_dir} already holds a run; continue it with --resume {run_dir} or pick another --run-dir"
+        )
     if not resume and cfg.family == "cac" and cfg.consistency_horizon is None:
         cfg = dataclasses.replace(cfg, consistency_horizon=cfg.steps)  # the schedule is the first plan's
     cfg.validate()
@@ -226,17 +241,23 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
     run = Run.build(cfg)
     agent = run.agent
     state = agent.init(cfg.seed)
-    sampler = NStepSampler(run.train_data, cfg.n_step, cfg.gamma, cfg.batch_size, seed=cfg.seed,
-                           reward_scale=run.metadata["reward_scale"])
+    sampler = NStepSampler(
+        run.train_data, cfg.n_step, cfg.gamma, cfg.batch_size, seed=cfg.seed, reward_scale=run.metadata["reward_scale"]
+    )
     counts = agent.param_counts(state)
     run.metadata["param_counts"] = counts
     start, evals, wall_before, before = 0, [], 0.0, {}
     if resume and (run_dir / "metadata.json").exists():
         before = json.loads((run_dir / "metadata.json").read_text())
-        if before.get("support") != run.metadata["support"] or before.get("reward_scale") != run.metadata["reward_scale"]:
-            raise RunDirError(f"{run_dir} was trained with support {before.get('support')} and reward scale "
-                              f"{before.get('reward_scale')}; the dataset now gives {run.metadata['support']} and "
-                              f"{run.metadata['reward_scale']}. Was the dataset replaced? Resume with the original.")
+        if (
+            before.get("support") != run.metadata["support"]
+            or before.get("reward_scale") != run.metadata["reward_scale"]
+        ):
+            raise RunDirError(
+                f"{run_dir} was trained with support {before.get('support')} and reward scale "
+                f"{before.get('reward_scale')}; the dataset now gives {run.metadata['support']} and "
+                f"{run.metadata['reward_scale']}. Was the dataset replaced? Resume with the original."
+            )
     if resume:
         if checkpoint_file is not None:
             found = _from_checkpoint(Path(checkpoint_file), ckpt_dir, state)
@@ -255,17 +276,21 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
     run.metadata["history"] = [*before.get("history", []), training_segment(run_dir, start)]
     atomic_write_text(run_dir / "config.json", cfg.to_json() + "\n")
     atomic_write_text(run_dir / "metadata.json", json.dumps(run.metadata, indent=2) + "\n")
-    log(f"run {run_dir}: critic {counts['critic']:,} params ({cfg.critic}, {cfg.critic_loss}, x{cfg.critic_ensemble}), "
+    log(
+        f"run {run_dir}: critic {counts['critic']:,} params ({cfg.critic}, {cfg.critic_loss}, x{cfg.critic_ensemble}), "
         f"{cfg.family} actor {counts['actor']:,} params {list(cfg.actor_hidden)}; support "
         f"[{agent.v_min:g}, {agent.v_max:g}] x {cfg.num_atoms}, reward scale {run.metadata['reward_scale']:g}, "
-        f"gamma {cfg.gamma}, n {cfg.n_step}, alpha {cfg.alpha} ({cfg.actor_loss}); device {jax.devices()[0]}")
+        f"gamma {cfg.gamma}, n {cfg.n_step}, alpha {cfg.alpha} ({cfg.actor_loss}); device {jax.devices()[0]}"
+    )
 
     update = agent.jit_update()
     host_policy = agent.host_policy()
     eval_episodes = cfg.eval_episodes if run.env is not None else 0
     if cfg.eval_episodes and run.env is None:
-        log(f"no evaluation environment for {cfg.dataset}: training without evaluation (give --eval-env ID, "
-            f"a registered Gymnasium id, to evaluate)")
+        log(
+            f"no evaluation environment for {cfg.dataset}: training without evaluation (give --eval-env ID, "
+            f"a registered Gymnasium id, to evaluate)"
+        )
     space = run.metadata["action_space"] or {"low": -1.0, "high": 1.0}
 
     def evaluate_now(st: TrainState, step: int) -> dict:
@@ -287,12 +312,18 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
             where = f"the last good checkpoint is {last[-1]}" if last else "no checkpoint was written yet"
             raise DivergenceError(
                 f"non-finite loss at step {bad}; training stopped and {where}. Try a lower --lr, "
-                f"a categorical critic, or check the support [{agent.v_min:g}, {agent.v_max:g}].")
+                f"a categorical critic, or check the support [{agent.v_min:g}, {agent.v_max:g}]."
+            )
 
     def save(st: TrainState, step: int, wall: float) -> None:
         check_finite(st)
-        checkpoint.save(ckpt_dir, st, step, {"sampler": sampler.get_state(), "evals": evals,
-                                             "wall_seconds": wall}, keep=cfg.keep_checkpoints)
+        checkpoint.save(
+            ckpt_dir,
+            st,
+            step,
+            {"sampler": sampler.get_state(), "evals": evals, "wall_seconds": wall},
+            keep=cfg.keep_checkpoints,
+        )
 
     bar = None
     if cfg.progress:
@@ -310,20 +341,30 @@ def train(cfg: Config | None = None, run_dir: str | Path | None = None, resume: 
             if step % cfg.log_every == 0 or step == cfg.steps:
                 check_finite(state)
                 now = time.time()
-                rec = {"step": step, **{k: float(v) for k, v in info.items()},
-                       "steps_per_sec": (step - s_log) / max(now - t_log, 1e-9),
-                       "wall_seconds": wall_before + now - t0}
+                rec = {
+                    "step": step,
+                    **{k: float(v) for k, v in info.items()},
+                    "steps_per_sec": (step - s_log) / max(now - t_log, 1e-9),
+                    "wall_seconds": wall_before + now - t0,
+                }
                 t_log, s_log = now, step
                 with open(run_dir / "metrics.jsonl", "a") as f:
                     f.write(json.dumps(rec) + "\n")
                 if bar is not None:
-                    bar.set_postfix(critic=f"{rec['critic_loss']:.4g}", actor=f"{rec['actor_loss']:.4g}",
-                                    q=f"{rec['q_mean']:.4g}", refresh=False)
+                    bar.set_postfix(
+                        critic=f"{rec['critic_loss']:.4g}",
+                        actor=f"{rec['actor_loss']:.4g}",
+                        q=f"{rec['q_mean']:.4g}",
+                        refresh=False,
+                    )
             if eval_episodes and (step % cfg.eval_every == 0 or step == cfg.steps):
                 check_finite(state)
                 rec = evaluate_now(state, step)
-                msg = (f"step {step}: " + (f"success {100 * rec['success']:.1f}%, " if rec["success"] is not None else "")
-                       + f"return {rec['return_mean']:.1f} +- {rec['return_std']:.1f} over {rec['episodes']} episodes")
+                msg = (
+                    f"step {step}: "
+                    + (f"success {100 * rec['success']:.1f}%, " if rec["success"] is not None else "")
+                    + f"return {rec['return_mean']:.1f} +- {rec['return_std']:.1f} over {rec['episodes']} episodes"
+                )
                 (bar.write if bar is not None else log)(msg)
             if step % cfg.checkpoint_every == 0 or step == cfg.steps:
                 save(state, step, wall_before + time.time() - t0)

@@ -70,22 +70,26 @@ class _PerThread:
     def _wrap_obs(self, x0, y0, c0, invoke):
         copyto, isfinite = np.copyto, math.isfinite
         if self.allow_nonfinite:
+
             def act1(obs):
                 copyto(x0, obs)
                 invoke()
                 return y0.copy()  # the engine reuses its buffer on the next call
         elif c0 is not None:  # the graph computes the finiteness check
+
             def act1(obs):
                 copyto(x0, obs)
                 invoke()
                 return y0.copy() if c0[0] == 0.0 else None
         else:  # checked after the copy, on the float32 row the engine reads (a float64 beyond float32 is inf)
+
             def act1(obs):
                 copyto(x0, obs)
                 if not isfinite(x0.dot(x0)) and not np.isfinite(x0).all():
                     return None
                 invoke()
                 return y0.copy()
+
         return act1
 
 
@@ -111,8 +115,9 @@ class OnnxBackend(_PerThread):
         try:
             self.session = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
         except Exception as e:
-            raise BackendError(f"{source} is not a loadable ONNX model ({type(e).__name__}: "
-                               f"{str(e).splitlines()[0][:200]})") from e
+            raise BackendError(
+                f"{source} is not a loadable ONNX model ({type(e).__name__}: {str(e).splitlines()[0][:200]})"
+            ) from e
         self._ort = ort
         props = self.session.get_modelmeta().custom_metadata_map
         try:
@@ -135,7 +140,7 @@ class OnnxBackend(_PerThread):
         self._init_threads()
 
     @classmethod
-    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> "OnnxBackend":
+    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> OnnxBackend:
         """Load a ``.onnx`` file; with ``verify``, its ``lac_sha256`` digest must match its bytes first."""
         model = _read(path)
         integrity = "unverified"
@@ -143,11 +148,14 @@ class OnnxBackend(_PerThread):
             try:
                 integrity = "verified" if onnx_digest_state(model) == "ok" else "absent"
             except IntegrityError as e:
-                raise BackendError(f"{path} failed its integrity check ({e}): the file was corrupted or modified "
-                                   f"after export. Re-export it: lac export RUN_DIR --format onnx") from None
+                raise BackendError(
+                    f"{path} failed its integrity check ({e}): the file was corrupted or modified "
+                    f"after export. Re-export it: lac export RUN_DIR --format onnx"
+                ) from None
             except ValueError as e:
-                raise BackendError(f"{path} is not a loadable ONNX model (truncated or garbled: {e}); "
-                                   f"re-export it or copy it again") from None
+                raise BackendError(
+                    f"{path} is not a loadable ONNX model (truncated or garbled: {e}); re-export it or copy it again"
+                ) from None
         backend = cls(model, threads, source=str(path))
         backend.integrity = integrity
         return backend
@@ -184,8 +192,10 @@ class OnnxBackend(_PerThread):
             def invoke():
                 run_c(c_binding, opts)
         else:  # the public call: about 1 us more
+
             def invoke():
                 sess.run_with_iobinding(binding, opts)
+
         act1 = self._wrap(x[0], y[0], c, invoke, None if z is None else z[0])
         act1._keep = (binding, values, x, y, c, z)  # the OrtValues share these buffers
         return act1
@@ -237,12 +247,14 @@ class LiteRTBackend(_PerThread):
         return interp
 
     @classmethod
-    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> "LiteRTBackend":
+    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> LiteRTBackend:
         """Load a ``.tflite`` with its JSON description; with ``verify``, both digests must match."""
         side = sidecar_path(path)
         if not side.exists():
-            raise BackendError(f"{path} has no description {side.name} beside it; a LAC TFLite artifact is the "
-                               f".tflite file and its .json (re-export with lac export --format tflite)")
+            raise BackendError(
+                f"{path} has no description {side.name} beside it; a LAC TFLite artifact is the "
+                f".tflite file and its .json (re-export with lac export --format tflite)"
+            )
         try:
             meta = json.loads(side.read_text())
         except (ValueError, UnicodeDecodeError) as e:
@@ -254,14 +266,18 @@ class LiteRTBackend(_PerThread):
         if verify:
             own = json_digest_ok(meta)
             if own is False:
-                raise BackendError(f"{side} failed its integrity check (its description_sha256 does not match its "
-                                   f"content): the description was corrupted or edited. Re-export: lac export "
-                                   f"RUN_DIR --format tflite")
+                raise BackendError(
+                    f"{side} failed its integrity check (its description_sha256 does not match its "
+                    f"content): the description was corrupted or edited. Re-export: lac export "
+                    f"RUN_DIR --format tflite"
+                )
             digest = sha256_bytes(model)
             if meta.get("sha256") != digest:
-                raise BackendError(f"{path} does not match its description {side.name} (sha256 {digest[:12]}... vs "
-                                   f"{str(meta.get('sha256'))[:12]}...): the file is truncated, corrupted or "
-                                   f"replaced. Re-export: lac export RUN_DIR --format tflite")
+                raise BackendError(
+                    f"{path} does not match its description {side.name} (sha256 {digest[:12]}... vs "
+                    f"{str(meta.get('sha256'))[:12]}...): the file is truncated, corrupted or "
+                    f"replaced. Re-export: lac export RUN_DIR --format tflite"
+                )
             integrity = "verified" if own else "absent"
         backend = cls(model, threads, source=str(path))
         backend.metadata = {k: v for k, v in meta.items() if k != "description_sha256"}
@@ -276,8 +292,11 @@ class LiteRTBackend(_PerThread):
         if interp is None:
             interp = tls.batch = self._new()
             ins = interp.get_input_details()
-            tls.io = (ins[self._obs_pos]["index"], interp.get_output_details()[self._action_pos]["index"],
-                      None if self._noise_pos is None else ins[self._noise_pos]["index"])
+            tls.io = (
+                ins[self._obs_pos]["index"],
+                interp.get_output_details()[self._action_pos]["index"],
+                None if self._noise_pos is None else ins[self._noise_pos]["index"],
+            )
             tls.rows = int(ins[self._obs_pos]["shape"][0])
         i, o, n = tls.io
         if x.shape[0] != tls.rows:

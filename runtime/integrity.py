@@ -37,6 +37,7 @@ def sha256_file(path, chunk: int = 1 << 20) -> str:
 
 # ---- protobuf wire format (just enough to walk ModelProto's top level) ------------------------
 
+
 def _varint(buf: bytes, i: int) -> tuple[int, int]:
     value, shift = 0, 0
     while True:
@@ -133,6 +134,7 @@ def onnx_digest_state(data: bytes) -> str:
 
 # ---- JSON descriptions that carry their own digest ----------------------------------------------
 
+
 def seal_json(record: dict, key: str = "description_sha256") -> dict:
     """``record`` plus ``key`` = sha256 of its canonical JSON (sorted keys, no ``key``)."""
     body = {k: v for k, v in record.items() if k != key}
@@ -162,7 +164,7 @@ def c_digest_state(data: bytes) -> str:
     cut = data.rfind(C_SEAL_PREFIX)
     if cut < 0 or not data.endswith(b" */\n"):
         return "absent"
-    recorded = data[cut + len(C_SEAL_PREFIX):-4].decode("ascii", "replace")
+    recorded = data[cut + len(C_SEAL_PREFIX) : -4].decode("ascii", "replace")
     actual = sha256_bytes(data[:cut])
     if recorded != actual:
         raise IntegrityError(f"sha256 {actual[:12]}... of the source does not match the recorded {recorded[:12]}...")

@@ -9,8 +9,8 @@ from __future__ import annotations
 import os
 import platform
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -22,14 +22,15 @@ class Protocol:
     threads: int = 1
     batch: int = 1
 
-    def validate(self) -> "Protocol":
+    def validate(self) -> Protocol:
         if self.warmup < 0 or self.iters < 1 or self.threads < 1 or self.batch < 1:
             raise ValueError(f"invalid protocol {asdict(self)}: warmup >= 0, iters >= 1, threads >= 1, batch >= 1")
         return self
 
 
-def time_calls(call: Callable[[], object], protocol: Protocol, progress: Callable[[int], None] | None = None
-               ) -> np.ndarray:
+def time_calls(
+    call: Callable[[], object], protocol: Protocol, progress: Callable[[int], None] | None = None
+) -> np.ndarray:
     """Per-call wall time in seconds of ``call()`` over ``protocol.iters`` calls after the warm-up."""
     for _ in range(protocol.warmup):
         call()
@@ -51,9 +52,16 @@ def summarize(seconds: np.ndarray, batch: int = 1) -> dict:
     """mean, p50, p90, p99 (ms per call) and per-action mean."""
     ms = seconds * 1e3
     p50, p90, p99 = np.percentile(ms, [50, 90, 99])
-    return {"mean_ms": float(ms.mean()), "p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
-            "std_ms": float(ms.std()), "min_ms": float(ms.min()), "per_action_mean_ms": float(ms.mean() / batch),
-            "iters": int(len(ms))}
+    return {
+        "mean_ms": float(ms.mean()),
+        "p50_ms": float(p50),
+        "p90_ms": float(p90),
+        "p99_ms": float(p99),
+        "std_ms": float(ms.std()),
+        "min_ms": float(ms.min()),
+        "per_action_mean_ms": float(ms.mean() / batch),
+        "iters": len(ms),
+    }
 
 
 def onnx_runner(model: bytes, inputs: Sequence[np.ndarray], threads: int = 1) -> Callable[[], object]:

@@ -64,8 +64,12 @@ def native_flags(cc: str) -> list[str]:
         probe = Path(d) / "p.c"
         probe.write_text("int lac_probe(void) { return 0; }\n")
         for flag in ("-march=native", "-mprefer-vector-width=512"):
-            if subprocess.run([cc, *flags, flag, "-Werror", "-c", str(probe), "-o", str(Path(d) / "p.o")],
-                              capture_output=True).returncode == 0:
+            if (
+                subprocess.run(
+                    [cc, *flags, flag, "-Werror", "-c", str(probe), "-o", str(Path(d) / "p.o")], capture_output=True
+                ).returncode
+                == 0
+            ):
                 flags.append(flag)
     return flags
 
@@ -82,16 +86,19 @@ def verify_pair(c_path: Path, source: bytes) -> tuple[bytes, str]:
     try:
         state = c_digest_state(source)
     except IntegrityError as e:
-        raise BackendError(f"{c_path} failed its integrity check ({e}): the file was corrupted or modified after "
-                           f"export. Re-export it: lac export RUN_DIR --format c") from None
+        raise BackendError(
+            f"{c_path} failed its integrity check ({e}): the file was corrupted or modified after "
+            f"export. Re-export it: lac export RUN_DIR --format c"
+        ) from None
     h_path = c_path.parent / header_of(source)
     header = _read(h_path)
     m = re.search(rb"\n \* Header \S+ sha256: ([0-9a-f]{64}) \*/\n", source)
-    if state == "ok":
-        if m is None or m.group(1).decode() != sha256_bytes(header):
-            raise BackendError(f"{h_path} does not match the digest its source {c_path.name} records: the header "
-                               f"was corrupted, edited or belongs to another export. Re-export: lac export RUN_DIR "
-                               f"--format c")
+    if state == "ok" and (m is None or m.group(1).decode() != sha256_bytes(header)):
+        raise BackendError(
+            f"{h_path} does not match the digest its source {c_path.name} records: the header "
+            f"was corrupted, edited or belongs to another export. Re-export: lac export RUN_DIR "
+            f"--format c"
+        )
     return header, state
 
 
@@ -105,13 +112,24 @@ def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
     header, _ = verify_pair(c_path, source)
     cc = cc or find_compiler()
     if cc is None:
-        raise BackendError(f"{c_path} needs a C compiler to load (none of $CC, cc, gcc, clang is on the PATH); "
-                           f"install one (e.g. apt-get install gcc), or build the library elsewhere with "
-                           f"lac.native.build and load the .so with its .json beside it")
+        raise BackendError(
+            f"{c_path} needs a C compiler to load (none of $CC, cc, gcc, clang is on the PATH); "
+            f"install one (e.g. apt-get install gcc), or build the library elsewhere with "
+            f"lac.native.build and load the .so with its .json beside it"
+        )
     flags = list(BASE_FLAGS) + (native_flags(cc) if native else [])
     cid = _compiler_id(cc)
-    key = hashlib.sha256(source + b"\0" + header + b"\0" + cid.encode() + b"\0" + " ".join(flags).encode()
-                         + b"\0" + os.uname().machine.encode()).hexdigest()[:32]
+    key = hashlib.sha256(
+        source
+        + b"\0"
+        + header
+        + b"\0"
+        + cid.encode()
+        + b"\0"
+        + " ".join(flags).encode()
+        + b"\0"
+        + os.uname().machine.encode()
+    ).hexdigest()[:32]
     target = Path(out) if out is not None else cache_dir() / f"{key}.so"
     with _LOCK:
         if out is None and target.exists() and sidecar_path(target).exists():
@@ -130,9 +148,16 @@ def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
             if res.returncode != 0:
                 raise BackendError(f"compiling {c_path} with {cc} failed: {res.stderr.strip()[:500]}")
             lib = tmp.read_bytes()
-            record = seal_json({"format": NATIVE_FORMAT, "sha256": sha256_bytes(lib),
-                                "source_sha256": sha256_bytes(source), "compiler": cid, "flags": flags,
-                                "machine": os.uname().machine})
+            record = seal_json(
+                {
+                    "format": NATIVE_FORMAT,
+                    "sha256": sha256_bytes(lib),
+                    "source_sha256": sha256_bytes(source),
+                    "compiler": cid,
+                    "flags": flags,
+                    "machine": os.uname().machine,
+                }
+            )
             side = Path(d) / "lib.so.json"
             side.write_text(json.dumps(record, indent=2) + "\n")
             os.replace(tmp, target)
@@ -143,8 +168,10 @@ def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
 def _check_library(path: Path) -> dict:
     side = sidecar_path(path)
     if not side.exists():
-        raise BackendError(f"{path} has no record {side.name} beside it (its digest); build the library with "
-                           f"lac.native.build, or load the .c file")
+        raise BackendError(
+            f"{path} has no record {side.name} beside it (its digest); build the library with "
+            f"lac.native.build, or load the .c file"
+        )
     try:
         record = json.loads(side.read_text())
     except (ValueError, UnicodeDecodeError) as e:
@@ -155,8 +182,10 @@ def _check_library(path: Path) -> dict:
         raise BackendError(f"{side} failed its integrity check (its description_sha256 does not match)")
     digest = sha256_bytes(_read(path))
     if record.get("sha256") != digest:
-        raise BackendError(f"{path} does not match its record {side.name} (sha256 {digest[:12]}... vs "
-                           f"{str(record.get('sha256'))[:12]}...): the library is truncated, corrupted or replaced")
+        raise BackendError(
+            f"{path} does not match its record {side.name} (sha256 {digest[:12]}... vs "
+            f"{str(record.get('sha256'))[:12]}...): the library is truncated, corrupted or replaced"
+        )
     return record
 
 
@@ -187,14 +216,18 @@ class NativeBackend(_PerThread):
             raise BackendError(f"{source} carries an unreadable description ({e})") from None
         c = self.metadata.get("c", {})
         if c.get("extra_inputs"):
-            raise BackendError(f"{source} takes inputs {list(c['extra_inputs'])} beyond the observation; the native "
-                               f"backend serves deterministic actors")
+            raise BackendError(
+                f"{source} takes inputs {list(c['extra_inputs'])} beyond the observation; the native "
+                f"backend serves deterministic actors"
+            )
         self._lib = lib  # keeps the library loaded
         try:  # the sizes the code was generated with; the spaces must agree with them
             self.obs_dim, self.act_dim = int(c["obs_dim"]), int(c["act_dim"])
         except (KeyError, TypeError, ValueError):
-            raise BackendError(f"{source}: its description does not give the actor's sizes (c.obs_dim, c.act_dim); "
-                               f"re-export it with lac export --format c") from None
+            raise BackendError(
+                f"{source}: its description does not give the actor's sizes (c.obs_dim, c.act_dim); "
+                f"re-export it with lac export --format c"
+            ) from None
         for key, dim in (("observation_space", self.obs_dim), ("action_space", self.act_dim)):
             space = self.metadata.get(key)
             if space is not None and int(np.prod(space.get("shape", [dim]))) != dim:
@@ -203,7 +236,7 @@ class NativeBackend(_PerThread):
         self._init_threads()
 
     @classmethod
-    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> "NativeBackend":
+    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> NativeBackend:
         """A ``.c`` actor (compiled into the cache on first use) or a built ``.so`` with its ``.json`` record."""
         path = Path(path)
         if path.suffix == ".c":

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.backends import BACKENDS, BackendError, LiteRTBackend, OnnxBackend
+from runtime.backends import BACKENDS, BackendError
 from runtime.native import NativeBackend
 
 SUPPORTED_FORMAT_VERSIONS = (1, 2)  # 1: before digests (read with a warning)
@@ -49,8 +49,9 @@ class Policy:
     call). Every call returns a new array.
     """
 
-    def __init__(self, backend, metadata: dict, allow_nonfinite: bool = False, source: str = "<policy>",
-                 seed: int | None = None):
+    def __init__(
+        self, backend, metadata: dict, allow_nonfinite: bool = False, source: str = "<policy>", seed: int | None = None
+    ):
         self._backend = backend
         self._run = backend.run
         self.metadata = dict(metadata)
@@ -81,20 +82,24 @@ class Policy:
 
     def _convert(self, obs) -> np.ndarray:
         if isinstance(obs, np.ma.MaskedArray):
-            raise TypeError("observation is a masked array; fill or drop the masked entries first "
-                            "(its hidden values would be used silently)")
+            raise TypeError(
+                "observation is a masked array; fill or drop the masked entries first "
+                "(its hidden values would be used silently)"
+            )
         try:
             x = np.asarray(obs)
         except (ValueError, TypeError) as e:  # ragged lists and the like
             raise TypeError(f"observation must be a numeric array of shape {self._obs_shape}: {e}") from None
         if x.dtype.kind not in "fiu":
-            raise TypeError(f"observation must be numeric (float or int), got dtype {x.dtype}; "
-                            f"expected shape {self._obs_shape}")
+            raise TypeError(
+                f"observation must be numeric (float or int), got dtype {x.dtype}; expected shape {self._obs_shape}"
+            )
         if x.dtype.kind == "f" and x.dtype.itemsize > 4 and x.size:
             big = np.abs(x[np.isfinite(x)]).max(initial=0.0)
             if big > np.finfo(np.float32).max:
-                raise ValueError(f"observation has a value {big:.3g} outside float32's range; the policy "
-                                 f"computes in float32")
+                raise ValueError(
+                    f"observation has a value {big:.3g} outside float32's range; the policy computes in float32"
+                )
         return x.astype(np.float32)
 
     def _prepare(self, obs) -> tuple[np.ndarray, bool]:
@@ -106,18 +111,23 @@ class Policy:
         elif len(shape) == self._obs_ndim + 1 and shape[1:] == self._obs_shape:
             single = False
             if shape[0] == 0:
-                raise ValueError(f"empty batch: got shape {shape}, expected (B, {', '.join(map(str, self._obs_shape))}) "
-                                 f"with B >= 1")
+                raise ValueError(
+                    f"empty batch: got shape {shape}, expected (B, {', '.join(map(str, self._obs_shape))}) with B >= 1"
+                )
         else:
-            raise ValueError(f"observation has shape {shape}; expected {self._obs_shape} for one observation "
-                             f"or (B, {', '.join(map(str, self._obs_shape))}) for a batch")
+            raise ValueError(
+                f"observation has shape {shape}; expected {self._obs_shape} for one observation "
+                f"or (B, {', '.join(map(str, self._obs_shape))}) for a batch"
+            )
         if not x.flags.c_contiguous:
             x = np.ascontiguousarray(x)
         # x.x is finite iff every entry is (up to overflow of huge values, which the exact check clears).
         if not self.allow_nonfinite and not math.isfinite(np.vdot(x, x)) and not np.isfinite(x).all():
             bad = np.argwhere(~np.isfinite(x))[0].tolist()
-            raise ValueError(f"observation contains NaN or inf (first at index {bad}); "
-                             f"pass allow_nonfinite=True to lac.load to serve such input anyway")
+            raise ValueError(
+                f"observation contains NaN or inf (first at index {bad}); "
+                f"pass allow_nonfinite=True to lac.load to serve such input anyway"
+            )
         return (x[None] if single else x), single
 
     def act(self, obs) -> np.ndarray:
@@ -126,8 +136,11 @@ class Policy:
             return self._act_noise(obs)
         # Fast path: one float32 observation of the right shape, on this thread's bound buffers; the
         # finiteness check is the graph's own (or the backend's), and None sends a bad one below.
-        if type(obs) is np.ndarray and obs.shape == self._obs_shape and (
-                obs.dtype is _F32 or (obs.dtype == _F64 and not self.allow_nonfinite)):
+        if (
+            type(obs) is np.ndarray
+            and obs.shape == self._obs_shape
+            and (obs.dtype is _F32 or (obs.dtype == _F64 and not self.allow_nonfinite))
+        ):
             a = self._act1(obs)  # float64 (MuJoCo's) is converted by the copy into the bound float32 row
             if a is not None:
                 return a
@@ -153,21 +166,26 @@ class Policy:
 
     def __repr__(self) -> str:
         m = self.metadata
-        return (f"Policy({self.source!r}, backend={self.backend}, env={m.get('env_id')}, preset={m.get('preset')}, "
-                f"family={m.get('family', 'deterministic')}, "
-                f"step={m.get('training_step')}, obs={self._obs_shape}, act={tuple(self.action_space.shape)})")
+        return (
+            f"Policy({self.source!r}, backend={self.backend}, env={m.get('env_id')}, preset={m.get('preset')}, "
+            f"family={m.get('family', 'deterministic')}, "
+            f"step={m.get('training_step')}, obs={self._obs_shape}, act={tuple(self.action_space.shape)})"
+        )
 
 
 def _check_metadata(meta: dict | None, source: str) -> dict:
     if meta is None:
-        raise LoadError(f"{source} is not a LAC policy: it carries no '{'lac_policy'}' description "
-                        f"(export it with lac export)")
+        raise LoadError(
+            f"{source} is not a LAC policy: it carries no '{'lac_policy'}' description (export it with lac export)"
+        )
     if meta.get("format") != "lac-policy":
         raise LoadError(f"{source} is not a LAC policy (format {meta.get('format')!r})")
     version = meta.get("format_version")
     if version not in SUPPORTED_FORMAT_VERSIONS:
-        raise LoadError(f"{source} has artifact format version {version!r}; this runtime reads versions "
-                        f"{list(SUPPORTED_FORMAT_VERSIONS)}: upgrade lac-rl (or re-export the policy)")
+        raise LoadError(
+            f"{source} has artifact format version {version!r}; this runtime reads versions "
+            f"{list(SUPPORTED_FORMAT_VERSIONS)}: upgrade lac-rl (or re-export the policy)"
+        )
     for key in ("observation_space", "action_space"):
         if key not in meta:
             raise LoadError(f"{source}: its description lacks {key!r}")
@@ -179,8 +197,10 @@ def _resolve(path: Path) -> Path:
         for name in ("policy.onnx", "policy.tflite", "policy.c"):
             if (path / name).exists():
                 return path / name
-        raise LoadError(f"{path} holds no exported policy (policy.onnx, policy.tflite or policy.c); "
-                        f"run: lac export {path} --format onnx")
+        raise LoadError(
+            f"{path} holds no exported policy (policy.onnx, policy.tflite or policy.c); "
+            f"run: lac export {path} --format onnx"
+        )
     if not path.exists():
         raise LoadError(f"{path} does not exist")
     return path
@@ -189,27 +209,44 @@ def _resolve(path: Path) -> Path:
 def _check_integrity(engine, meta: dict, source: str, verify: bool) -> str:
     """The artifact's digest state; an artifact of format 2+ without its digest is refused."""
     if not verify:
-        warnings.warn(f"{source}: integrity check skipped (verify=False); a corrupted file "
-                      f"would give wrong actions without an error", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"{source}: integrity check skipped (verify=False); a corrupted file "
+            f"would give wrong actions without an error",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return "unverified"
     if engine.integrity == "absent":
         if meta.get("format_version", 1) >= 2:
-            raise LoadError(f"{source} lacks the digest that artifact format {meta['format_version']} carries: "
-                            f"the file was corrupted or modified after export. Re-export it with lac export")
-        warnings.warn(f"{source} is a format-1 artifact without a digest: it cannot be checked for corruption. "
-                      f"Re-export it with this version of lac export", RuntimeWarning, stacklevel=3)
+            raise LoadError(
+                f"{source} lacks the digest that artifact format {meta['format_version']} carries: "
+                f"the file was corrupted or modified after export. Re-export it with lac export"
+            )
+        warnings.warn(
+            f"{source} is a format-1 artifact without a digest: it cannot be checked for corruption. "
+            f"Re-export it with this version of lac export",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return "legacy (no digest)"
     return engine.integrity
 
 
-def load(path, backend: str = "auto", threads: int = 1, allow_nonfinite: bool = False,
-         verify: bool = True, seed: int | None = None) -> Policy:
+def load(
+    path,
+    backend: str = "auto",
+    threads: int = 1,
+    allow_nonfinite: bool = False,
+    verify: bool = True,
+    seed: int | None = None,
+) -> Policy:
     """Load an exported LAC policy.
 
     ``path``: a ``.onnx`` file, a ``.tflite`` file (with its ``.json`` description beside it), a C actor
     ``.c`` (with its ``.h``; compiled into a cache on first load, see :mod:`runtime.native`) or a library built
     from one (``.so`` with its ``.json``), or a run directory holding ``policy.onnx`` / ``policy.tflite`` /
-    ``policy.c``. ``backend``: ``auto`` (by file type), ``onnxruntime``, ``litert`` or ``native``. ``threads``: intra-op threads of the engine. ``verify``: check the
+    ``policy.c``. ``backend``: ``auto`` (by file type), ``onnxruntime``, ``litert`` or ``native``. ``threads``:
+    intra-op threads of the engine. ``verify``: check the
     artifact's sha256 digest before serving it (a mismatch raises LoadError); ``False`` skips the
     check with a warning. ``seed``: the noise generator of a generative family's artifact.
     """
@@ -236,12 +273,19 @@ def load(path, backend: str = "auto", threads: int = 1, allow_nonfinite: bool = 
     # The graph must take and give what the description says.
     probe = np.zeros((1, *policy.observation_space.shape), np.float32)
     try:
-        out = engine.run(probe, np.zeros((1, *engine.noise_shape), np.float32)) if engine.noise_shape \
+        out = (
+            engine.run(probe, np.zeros((1, *engine.noise_shape), np.float32))
+            if engine.noise_shape
             else engine.run(probe)
+        )
     except Exception as e:
-        raise LoadError(f"{path}: the model does not accept observations of shape "
-                        f"{policy.observation_space.shape} described in its metadata ({e})") from None
+        raise LoadError(
+            f"{path}: the model does not accept observations of shape "
+            f"{policy.observation_space.shape} described in its metadata ({e})"
+        ) from None
     if tuple(out.shape[1:]) != tuple(policy.action_space.shape) or out.dtype != np.float32:
-        raise LoadError(f"{path}: the model returns {out.dtype} actions of shape {out.shape[1:]}, its "
-                        f"description says float32 {policy.action_space.shape}")
+        raise LoadError(
+            f"{path}: the model returns {out.dtype} actions of shape {out.shape[1:]}, its "
+            f"description says float32 {policy.action_space.shape}"
+        )
     return policy

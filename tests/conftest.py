@@ -47,9 +47,18 @@ def exported_runs(tiny_data_dir, tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     out = {}
     for name, hidden in (("lac-s", (256, 256)), ("lac-l", (512, 512, 512, 512))):
-        cfg = make_config("tiny", env="puzzle-3x3-play-singletask-task1-v0", data_dir=str(tiny_data_dir),
-                          steps=30, eval_episodes=0, log_every=10, checkpoint_every=30, progress=False,
-                          batch_size=32, actor_hidden=hidden)
+        cfg = make_config(
+            "tiny",
+            env="puzzle-3x3-play-singletask-task1-v0",
+            data_dir=str(tiny_data_dir),
+            steps=30,
+            eval_episodes=0,
+            log_every=10,
+            checkpoint_every=30,
+            progress=False,
+            batch_size=32,
+            actor_hidden=hidden,
+        )
         run_dir = root / name
         train(cfg, run_dir=run_dir, log=lambda *_: None)
         onnx_path, _ = export_policy(run_dir, "onnx")
@@ -82,11 +91,23 @@ def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
     out = {"onnx": exported_runs["lac-s"]["onnx"], "tflite": exported_runs["lac-s"]["tflite"]}
     d = tmp_path_factory.mktemp("kinds")
     for fmt in ("onnx", "tflite"):
-        out[f"int8-{fmt}"], _ = export_policy(run_dir, fmt, out=d / f"policy.int8.{fmt}", quantize="int8",
-                                              gate_episodes=1)
-    cfg = make_config("tiny", family="fql", flow_steps=2, env="puzzle-3x3-play-singletask-task1-v0",
-                      data_dir=str(tiny_data_dir), steps=4, eval_episodes=0, actor_hidden=(32, 32),
-                      log_every=2, checkpoint_every=4, progress=False, batch_size=16)
+        out[f"int8-{fmt}"], _ = export_policy(
+            run_dir, fmt, out=d / f"policy.int8.{fmt}", quantize="int8", gate_episodes=1
+        )
+    cfg = make_config(
+        "tiny",
+        family="fql",
+        flow_steps=2,
+        env="puzzle-3x3-play-singletask-task1-v0",
+        data_dir=str(tiny_data_dir),
+        steps=4,
+        eval_episodes=0,
+        actor_hidden=(32, 32),
+        log_every=2,
+        checkpoint_every=4,
+        progress=False,
+        batch_size=16,
+    )
     fql = d / "fql"
     train(cfg, run_dir=fql, log=lambda *_: None)
     for fmt in ("onnx", "tflite"):

@@ -21,9 +21,9 @@ def test_base_install_serves_an_onnx_policy(exported_runs, tmp_path):
         missing = [m for m in ('jax', 'flax', 'tensorflow', 'optax', 'ogbench', 'onnx')
                    if importlib.util.find_spec(m)]
         assert not missing, f'base install has {{missing}}'
-        p = lac.load({str(exported_runs['lac-s']['onnx'])!r})
+        p = lac.load({str(exported_runs["lac-s"]["onnx"])!r})
         assert p.integrity == 'verified', p.integrity
-        data = bytearray(open({str(exported_runs['lac-s']['onnx'])!r}, 'rb').read())
+        data = bytearray(open({str(exported_runs["lac-s"]["onnx"])!r}, 'rb').read())
         data[len(data) // 2] ^= 0x01  # one bit in the weights
         open('flipped.onnx', 'wb').write(bytes(data))
         try:

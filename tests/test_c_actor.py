@@ -28,13 +28,15 @@ def jax_actor(run_dir):
 
 def _graph(nodes, inputs, outputs, inits):
     """A small ONNX model of row operations (batch axis 'B')."""
-    import onnx
     from onnx import TensorProto, helper, numpy_helper
 
     g = helper.make_graph(
-        nodes, "g", [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["B", w]) for n, w in inputs],
+        nodes,
+        "g",
+        [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["B", w]) for n, w in inputs],
         [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["B", w]) for n, w in outputs],
-        [numpy_helper.from_array(np.asarray(v, np.float32), k) for k, v in inits.items()])
+        [numpy_helper.from_array(np.asarray(v, np.float32), k) for k, v in inits.items()],
+    )
     return helper.make_model(g, opset_imports=[helper.make_opsetid("", 20)]).SerializeToString()
 
 
@@ -63,9 +65,16 @@ def test_tanh_and_gelu_approximations_are_within_their_measured_bound(tmp_path):
     from onnx import helper
 
     n = 1000
-    model = _graph([helper.make_node("Tanh", ["x"], ["t"]), helper.make_node("Gelu", ["x"], ["g"],
-                                                                            approximate="tanh"),
-                    helper.make_node("Concat", ["t", "g"], ["y"], axis=1)], [("x", n)], [("y", 2 * n)], {})
+    model = _graph(
+        [
+            helper.make_node("Tanh", ["x"], ["t"]),
+            helper.make_node("Gelu", ["x"], ["g"], approximate="tanh"),
+            helper.make_node("Concat", ["t", "g"], ["y"], axis=1),
+        ],
+        [("x", n)],
+        [("y", 2 * n)],
+        {},
+    )
     call, _ = _native(model, tmp_path)
     x = np.concatenate([np.linspace(-20, 20, 400 * n), np.linspace(-3, 3, 100 * n)]).astype(np.float32)
     y, refused = call(x.reshape(-1, n))
@@ -73,7 +82,7 @@ def test_tanh_and_gelu_approximations_are_within_their_measured_bound(tmp_path):
     xs = x.reshape(-1, n).astype(np.float64)
     t, g = y[:, :n].astype(np.float64), y[:, n:].astype(np.float64)
     tanh_err = np.abs(t - np.tanh(xs)).max()
-    exact_gelu = 0.5 * xs * (1 + np.tanh(c_actor.GELU_K * (xs + 0.044715 * xs ** 3)))
+    exact_gelu = 0.5 * xs * (1 + np.tanh(c_actor.GELU_K * (xs + 0.044715 * xs**3)))
     gelu_err = (np.abs(g - exact_gelu) / np.maximum(1.0, np.abs(xs))).max()
     assert tanh_err <= c_actor.TANH_MAX_ABS_ERROR, tanh_err
     assert gelu_err <= 2 * c_actor.TANH_MAX_ABS_ERROR, gelu_err  # 0.5 |x| times tanh's error, plus rounding
@@ -86,10 +95,18 @@ def test_every_supported_operator_matches_onnx_runtime(tmp_path):
 
     rng = np.random.default_rng(0)
     # weights of scale 1/sqrt(fan-in), as trained layers have: values stay O(1), so 2e-6 is float32 rounding
-    inits = {"W1": rng.normal(size=(7, 12)) / 7 ** 0.5, "B1": rng.normal(size=12),
-             "W2t": rng.normal(size=(9, 15)) / 15 ** 0.5, "B2": rng.normal(size=9),
-             "M": rng.normal(size=(9, 6)) / 3, "C": rng.normal(size=6), "two": 2.0,
-             "lo": -0.5, "hi": 0.75, "D": rng.uniform(1, 2, size=6)}
+    inits = {
+        "W1": rng.normal(size=(7, 12)) / 7**0.5,
+        "B1": rng.normal(size=12),
+        "W2t": rng.normal(size=(9, 15)) / 15**0.5,
+        "B2": rng.normal(size=9),
+        "M": rng.normal(size=(9, 6)) / 3,
+        "C": rng.normal(size=6),
+        "two": 2.0,
+        "lo": -0.5,
+        "hi": 0.75,
+        "D": rng.uniform(1, 2, size=6),
+    }
     nodes = [
         helper.make_node("Gemm", ["x", "W1", "B1"], ["h1"], alpha=0.5, beta=2.0),
         helper.make_node("Relu", ["h1"], ["r1"]),
@@ -115,10 +132,13 @@ def test_every_supported_operator_matches_onnx_runtime(tmp_path):
     (tmp_path / "g.h").write_text(hdr)
     (tmp_path / "main.c").write_text(
         '#include <stdio.h>\n#include "g.h"\nint main(void) { float x[7], z[3], y[6]; int r, j;\n'
-        '  while (fread(x, sizeof x, 1, stdin) == 1 && fread(z, sizeof z, 1, stdin) == 1) {\n'
-        '    r = lac_act(x, y, z); if (r) return 2; fwrite(y, sizeof y, 1, stdout); } (void)j; return 0; }\n')
-    subprocess.run(["cc", "-std=c99", "-O2", "-o", str(tmp_path / "g"), str(tmp_path / "main.c"),
-                    str(tmp_path / "g.c")], check=True)
+        "  while (fread(x, sizeof x, 1, stdin) == 1 && fread(z, sizeof z, 1, stdin) == 1) {\n"
+        "    r = lac_act(x, y, z); if (r) return 2; fwrite(y, sizeof y, 1, stdout); } (void)j; return 0; }\n"
+    )
+    subprocess.run(
+        ["cc", "-std=c99", "-O2", "-o", str(tmp_path / "g"), str(tmp_path / "main.c"), str(tmp_path / "g.c")],
+        check=True,
+    )
     feed = np.concatenate([x, z], axis=1).astype(np.float32).tobytes()
     out = subprocess.run([str(tmp_path / "g")], input=feed, capture_output=True, check=True).stdout
     got = np.frombuffer(out, np.float32).reshape(50, 6)
@@ -142,15 +162,36 @@ def test_the_c_export_of_a_run_passes_its_gate_and_compiles_clean(c_exports, tmp
     assert meta["parity"]["reference"] == "jax" and meta["parity"]["max_abs"] <= 1e-5
     assert meta["artifact"] == "c" and meta["c"]["generator_version"] == c_actor.GENERATOR_VERSION
     header = c_path.with_suffix(".h").read_text()
-    for needle in ("#define LAC_OBS_DIM 55", "#define LAC_ACT_DIM 5", f'LAC_GENERATOR_VERSION "{c_actor.GENERATOR_VERSION}"',
-                   f'LAC_SOURCE_SHA256 "{meta["source_sha256"]}"', "Observation space:", "Action space:"):
+    for needle in (
+        "#define LAC_OBS_DIM 55",
+        "#define LAC_ACT_DIM 5",
+        f'LAC_GENERATOR_VERSION "{c_actor.GENERATOR_VERSION}"',
+        f'LAC_SOURCE_SHA256 "{meta["source_sha256"]}"',
+        "Observation space:",
+        "Action space:",
+    ):
         assert needle in header, needle
     source = c_path.read_text()
     assert "malloc" not in source and "#include <math.h>" not in source
     for cc in ("gcc", "clang"):
         assert shutil.which(cc), f"{cc} is missing: apt-get install {cc}"
-        r = subprocess.run([cc, "-std=c99", "-Wall", "-Wextra", "-Werror", "-pedantic", "-O2", "-c", str(c_path),
-                            "-o", str(tmp_path / f"{cc}.o")], capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                cc,
+                "-std=c99",
+                "-Wall",
+                "-Wextra",
+                "-Werror",
+                "-pedantic",
+                "-O2",
+                "-c",
+                str(c_path),
+                "-o",
+                str(tmp_path / f"{cc}.o"),
+            ],
+            capture_output=True,
+            text=True,
+        )
         assert r.returncode == 0, r.stderr[-2000:]
         nm = subprocess.run(["nm", str(tmp_path / f"{cc}.o")], capture_output=True, text=True, check=True).stdout
         undefined = [ln.split()[-1] for ln in nm.splitlines() if ln.split()[0] == "U"]
@@ -165,7 +206,7 @@ def test_the_c_export_from_an_onnx_file_and_a_wrong_one_is_refused(exported_runs
     from export.artifact import ParityError
 
     onnx = exported_runs["lac-s"]["onnx"]
-    path, meta = c_export.export_c(onnx, out=tmp_path / "from_onnx.c")
+    _, meta = c_export.export_c(onnx, out=tmp_path / "from_onnx.c")
     assert meta["parity"]["reference"].startswith("onnxruntime") and meta["parity"]["max_abs"] <= 1e-5
     real = c_export.generate
 
@@ -272,8 +313,9 @@ def test_a_tampered_c_actor_or_library_is_refused(c_exports, tmp_path, monkeypat
     with pytest.raises(LoadError, match="failed its integrity check"):
         lac.load(d / "policy.c")
     (d / "policy.c").write_text(text)
-    (d / "policy.h").write_text(src.with_suffix(".h").read_text().replace("#define LAC_ACT_DIM 5",
-                                                                        "#define LAC_ACT_DIM 4"))
+    (d / "policy.h").write_text(
+        src.with_suffix(".h").read_text().replace("#define LAC_ACT_DIM 5", "#define LAC_ACT_DIM 4")
+    )
     with pytest.raises(LoadError, match="does not match the digest"):
         lac.load(d / "policy.c")
     (d / "policy.h").write_text(src.with_suffix(".h").read_text())
@@ -296,12 +338,32 @@ def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch
     out = tmp_path / "cli" / "policy.c"
     monkeypatch.setenv("LAC_NATIVE_CACHE", str(tmp_path / "cache"))
     env = dict(os.environ)
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "export", str(exported_runs["lac-s"]["run_dir"]), "--format",
-                        "c", "--out", str(out), "--c-block", "16"], capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lac.cli",
+            "export",
+            str(exported_runs["lac-s"]["run_dir"]),
+            "--format",
+            "c",
+            "--out",
+            str(out),
+            "--c-block",
+            "16",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "parity vs jax" in r.stdout and "(tolerance 1e-05)" in r.stdout and out.with_suffix(".h").exists()
     assert lac.load(out).metadata["c"]["block"] == 16
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", "--policy", str(out), "--episodes", "1"],
-                       capture_output=True, text=True, env=env)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "eval", "--policy", str(out), "--episodes", "1"],
+        capture_output=True,
+        text=True,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "success" in r.stdout

@@ -1,3 +1,4 @@
+import contextlib
 import json
 import os
 import signal
@@ -8,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import TINY, TINY_DATASET
+
 from lac.data.generate import GenerationError, generate, provenance_path
 from lac.data.loading import DatasetError, check_file, load_singletask
 from lac.data.names import UnknownDatasetError, dataset_files, parse
@@ -41,9 +42,11 @@ def test_generation_is_deterministic_and_independent_of_workers(tmp_path, tiny_d
 
 def test_generation_resumes_after_kill_9(tmp_path, tiny_data_dir):
     """Kill the generator while it writes shards; the rerun finishes and equals an uninterrupted run."""
-    code = (f"from lac.data.generate import generate; generate({TINY_DATASET!r}, {str(tmp_path)!r}, "
-            f"episodes={TINY['episodes']}, val_episodes={TINY['val_episodes']}, "
-            f"episode_steps={TINY['episode_steps']}, workers=1, seed=0, progress=False)")
+    code = (
+        f"from lac.data.generate import generate; generate({TINY_DATASET!r}, {str(tmp_path)!r}, "
+        f"episodes={TINY['episodes']}, val_episodes={TINY['val_episodes']}, "
+        f"episode_steps={TINY['episode_steps']}, workers=1, seed=0, progress=False)"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
     deadline = time.time() + 120
     shards = []
@@ -55,7 +58,7 @@ def test_generation_resumes_after_kill_9(tmp_path, tiny_data_dir):
     assert shards, "no shard appeared before the generator finished"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    train, val = dataset_files(parse(TINY_DATASET), tmp_path)
+    train, _ = dataset_files(parse(TINY_DATASET), tmp_path)
     assert not train.exists()  # an interrupted run never leaves a dataset file
     generate(TINY_DATASET, tmp_path, **{**TINY, "workers": 1}, progress=False)
     ref = np.load(dataset_files(parse(TINY_DATASET), tiny_data_dir)[0], allow_pickle=False)
@@ -72,11 +75,14 @@ def test_a_second_generator_waits_for_the_first_and_does_not_generate_again(tmp_
     import threading
 
     base = parse(TINY_DATASET).base
-    lock = open(tmp_path / f".{base}.generate.lock", "w")
+    lock = open(tmp_path / f".{base}.generate.lock", "w")  # noqa: SIM115 - held across the threads below
     fcntl.flock(lock, fcntl.LOCK_EX)  # the first generator, busy
     got = {}
-    waiter = threading.Thread(target=lambda: got.setdefault(
-        "paths", generate(TINY_DATASET, tmp_path, **{**TINY, "workers": 1}, progress=False)))
+    waiter = threading.Thread(
+        target=lambda: got.setdefault(
+            "paths", generate(TINY_DATASET, tmp_path, **{**TINY, "workers": 1}, progress=False)
+        )
+    )
     waiter.start()
     deadline = time.time() + 30
     while "waiting for another process" not in capfd.readouterr().err and time.time() < deadline:
@@ -115,8 +121,10 @@ def _alive(pid: int) -> bool:
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signals are Linux's")
 def test_generation_workers_die_with_the_generator(tmp_path):
     """A generator killed with SIGKILL (a sweep's run stopped by its driver) leaves no worker generating on."""
-    code = (f"from lac.data.generate import generate; generate({TINY_DATASET!r}, {str(tmp_path)!r}, "
-            f"episodes=20, val_episodes=1, episode_steps=3000, workers=2, seed=0, progress=False)")
+    code = (
+        f"from lac.data.generate import generate; generate({TINY_DATASET!r}, {str(tmp_path)!r}, "
+        f"episodes=20, val_episodes=1, episode_steps=3000, workers=2, seed=0, progress=False)"
+    )
     proc = subprocess.Popen([sys.executable, "-c", code], start_new_session=True)
     try:
         deadline = time.time() + 120
@@ -133,10 +141,8 @@ def test_generation_workers_die_with_the_generator(tmp_path):
             time.sleep(0.05)
         assert not any(_alive(w) for w in workers)
     finally:
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
 
 
 def test_unknown_dataset_name():
@@ -218,8 +224,11 @@ def test_directory_that_cannot_be_created_is_a_clear_error(tmp_path):
 
 
 def test_data_info_cli(tiny_data_dir):
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "data", "info", TINY_DATASET, "--dir", str(tiny_data_dir)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "data", "info", TINY_DATASET, "--dir", str(tiny_data_dir)],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     assert "transitions" in r.stdout and "reward" in r.stdout and "provenance" in r.stdout
 

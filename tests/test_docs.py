@@ -1,4 +1,6 @@
-"""docs/cli.md is the CLI's own --help (python -m lac.cli_reference > docs/cli.md): every command, option and help text."""
+"""docs/cli.md is the CLI's own --help (python -m lac.cli_reference > docs/cli.md): every command, option and
+help text."""
+
 from pathlib import Path
 
 from lac.cli import build_parser
@@ -29,4 +31,6 @@ def test_every_command_option_and_help_text_is_in_docs_cli_md():
             for flag in action.option_strings:
                 assert flag in text, f"{name} {flag}; {REGENERATE}"
             if action.help and action.help != "==SUPPRESS==" and action.option_strings:
-                assert _squeeze(action.help.replace("%%", "%")) in text, f"{name} {action.option_strings}: help; {REGENERATE}"
+                assert _squeeze(action.help.replace("%%", "%")) in text, (
+                    f"{name} {action.option_strings}: help; {REGENERATE}"
+                )

@@ -38,12 +38,15 @@ def test_other_warnings_still_show():
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         with quiet_env_construction():
-            warnings.warn("something else", UserWarning)
+            warnings.warn("something else", UserWarning, stacklevel=1)
     assert [str(w.message) for w in caught] == ["something else"]
 
 
 def test_cli_prints_no_box_warning(exported_runs):
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", "--policy", str(exported_runs["lac-s"]["onnx"]),
-                        "--episodes", "1"], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "eval", "--policy", str(exported_runs["lac-s"]["onnx"]), "--episodes", "1"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "precision lowered" not in r.stderr and "success" in r.stdout

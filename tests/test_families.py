@@ -160,14 +160,24 @@ def test_consistency_function_is_the_identity_at_sigma_min_and_the_schedule_grow
 
 # ---- end to end: train, checkpoint, resume, export, load, act ---------------------------------
 
-FAMILY_RUN = dict(actor_hidden=(32, 32), num_samples=4, diffusion_steps=3, batch_size=32, eval_episodes=0,
-                  log_every=10, checkpoint_every=10, progress=False, env="puzzle-3x3-play-singletask-task1-v0")
+FAMILY_RUN = dict(
+    actor_hidden=(32, 32),
+    num_samples=4,
+    diffusion_steps=3,
+    batch_size=32,
+    eval_episodes=0,
+    log_every=10,
+    checkpoint_every=10,
+    progress=False,
+    env="puzzle-3x3-play-singletask-task1-v0",
+)
 
 
 RESUMED = ("fql", "fawac", "idql", "cac")  # every family: interrupted at 10 steps, resumed to 20
 # IDQL and CAC put their critic in the graph: here their own critics' shape, a twin MLP with the min.
-TWIN_MLP = dict(critic="mlp", critic_width=32, critic_depth=2, critic_loss="mse", n_step=1, critic_ensemble=2,
-                q_agg="min")
+TWIN_MLP = dict(
+    critic="mlp", critic_width=32, critic_depth=2, critic_loss="mse", n_step=1, critic_ensemble=2, q_agg="min"
+)
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +189,9 @@ def family_runs(tiny_data_dir, tmp_path_factory):
     out = {}
     for fam in ("fql", "fawac", "idql", "cac"):
         # FQL: 3 steps to distil; CAC: the schedule's horizon is the full run's for the interrupted one too
-        extra = {"fql": {"flow_steps": 3}, "idql": TWIN_MLP, "cac": {**TWIN_MLP, "consistency_horizon": 20}}.get(fam, {})
+        extra = {"fql": {"flow_steps": 3}, "idql": TWIN_MLP, "cac": {**TWIN_MLP, "consistency_horizon": 20}}.get(
+            fam, {}
+        )
         cfg = make_config("tiny", family=fam, data_dir=str(tiny_data_dir), steps=20, **FAMILY_RUN, **extra)
         straight, split = root / f"{fam}-straight", root / f"{fam}-split"
         train(cfg, run_dir=straight, log=lambda *_: None)
@@ -235,8 +247,14 @@ def test_a_cac_run_keeps_its_noise_schedule_when_extended(tiny_data_dir, tmp_pat
     from lac.config import make_config
     from lac.train import RunDirError, train
 
-    cfg = make_config("tiny", family="cac", data_dir=str(tiny_data_dir), steps=4,
-                      **{**FAMILY_RUN, "checkpoint_every": 2, "log_every": 2}, **TWIN_MLP)
+    cfg = make_config(
+        "tiny",
+        family="cac",
+        data_dir=str(tiny_data_dir),
+        steps=4,
+        **{**FAMILY_RUN, "checkpoint_every": 2, "log_every": 2},
+        **TWIN_MLP,
+    )
     train(cfg, run_dir=tmp_path / "r", log=lambda *_: None)
     assert json.loads((tmp_path / "r" / "config.json").read_text())["consistency_horizon"] == 4
     with pytest.raises(RunDirError, match=r"\['lr'\] cannot change"):  # what a run learns stays
@@ -318,8 +336,10 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
     run, state, _, _ = restore(straight, make_env=False)
     obs = jnp.asarray(run.train_data.observations[:6], jnp.float32)
     noise = jax.random.normal(jax.random.PRNGKey(0), (6, *run.agent.family.noise_shape()))
-    assert np.array_equal(np.asarray(select_best(*run.agent.scored_policy(state)(obs, noise))),
-                          np.asarray(run.agent.policy(state)(obs, noise)))
+    assert np.array_equal(
+        np.asarray(select_best(*run.agent.scored_policy(state)(obs, noise))),
+        np.asarray(run.agent.policy(state)(obs, noise)),
+    )
     with pytest.raises(ParityError, match="candidates max") as err:
         export_policy(straight, "onnx", out=straight / "strict.onnx", tolerance=1e-12, parity_n=64)
     cand = float(re.search(r"candidates max ([0-9.e+-]+)", str(err.value)).group(1))

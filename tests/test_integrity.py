@@ -137,7 +137,7 @@ def test_an_onnx_file_without_its_digest_is_refused(exported_runs, tmp_path):
 
 def test_checkpoint_corruption_matrix(exported_runs, tmp_path):
     run_dir = exported_runs["lac-s"]["run_dir"]
-    run, template, step, path = restore(run_dir, make_env=False)
+    _, template, step, path = restore(run_dir, make_env=False)
     data = path.read_bytes()
     accepted = []
     ckpt_dir = tmp_path / "checkpoints"
@@ -160,8 +160,17 @@ def test_a_corrupted_latest_checkpoint_is_an_error_naming_the_older_one(tmp_path
     from lac.config import make_config
     from lac.train import train
 
-    cfg = make_config("tiny", env="puzzle-3x3-play-singletask-task1-v0", data_dir=str(tiny_data_dir), steps=20,
-                      eval_episodes=0, log_every=10, checkpoint_every=10, progress=False, batch_size=32)
+    cfg = make_config(
+        "tiny",
+        env="puzzle-3x3-play-singletask-task1-v0",
+        data_dir=str(tiny_data_dir),
+        steps=20,
+        eval_episodes=0,
+        log_every=10,
+        checkpoint_every=10,
+        progress=False,
+        batch_size=32,
+    )
     run_dir = tmp_path / "run"
     train(cfg, run_dir=run_dir, log=lambda *_: None)
     ckpts = checkpoint.list_checkpoints(run_dir / "checkpoints")
@@ -175,7 +184,10 @@ def test_a_corrupted_latest_checkpoint_is_an_error_naming_the_older_one(tmp_path
     summary = train(run_dir=run_dir, resume=True, steps=30, log=lambda *_: None, checkpoint_file=ckpts[0])
     assert summary["steps"] == 30
     names = [p.name for p in checkpoint.list_checkpoints(run_dir / "checkpoints")]
-    assert names[-1] == "ckpt_000000030.msgpack" and (run_dir / "checkpoints" / ".ckpt_000000020.msgpack.superseded").exists()
+    assert (
+        names[-1] == "ckpt_000000030.msgpack"
+        and (run_dir / "checkpoints" / ".ckpt_000000020.msgpack.superseded").exists()
+    )
 
 
 def _copy_generated(src_dir, dst_dir):
@@ -206,7 +218,7 @@ def test_dataset_corruption_matrix(tiny_data_dir, tmp_path):
 
 
 def test_a_corrupted_dataset_is_refused_before_training(tiny_data_dir, tmp_path):
-    train, val = _copy_generated(tiny_data_dir, tmp_path)
+    train, _ = _copy_generated(tiny_data_dir, tmp_path)
     data = bytearray(train.read_bytes())
     data[len(data) // 2] ^= 0x01
     train.write_bytes(bytes(data))

@@ -53,8 +53,14 @@ def test_reference_graphs_have_the_stated_structure():
 
 
 def test_harness_json_schema_and_table(exported_runs, tmp_path):
-    doc = run_latency([exported_runs["lac-s"]["onnx"]], baselines="FBRAC", backends=("onnxruntime",),
-                      protocol=Protocol(warmup=2, iters=30), hidden=(64, 64), progress=False)
+    doc = run_latency(
+        [exported_runs["lac-s"]["onnx"]],
+        baselines="FBRAC",
+        backends=("onnxruntime",),
+        protocol=Protocol(warmup=2, iters=30),
+        hidden=(64, 64),
+        progress=False,
+    )
     json.dumps(doc)  # JSON-able
     assert doc["protocol"] == {"warmup": 2, "iters": 30, "threads": 1, "batch": 1}
     assert {"cpu", "cores", "versions"} <= set(doc["machine"]) and "onnxruntime" in doc["machine"]["versions"]
@@ -76,21 +82,46 @@ def test_harness_json_schema_and_table(exported_runs, tmp_path):
 
 
 def test_bench_cli(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "bench", "latency", "--baselines", "FQL", "--hidden", "32",
-                        "--warmup", "1", "--iters", "20", "--no-progress", "--json", str(tmp_path / "r.json"),
-                        "--markdown", str(tmp_path / "r.md")], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lac.cli",
+            "bench",
+            "latency",
+            "--baselines",
+            "FQL",
+            "--hidden",
+            "32",
+            "--warmup",
+            "1",
+            "--iters",
+            "20",
+            "--no-progress",
+            "--json",
+            str(tmp_path / "r.json"),
+            "--markdown",
+            str(tmp_path / "r.md"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     doc = json.loads((tmp_path / "r.json").read_text())
     assert {x["method"] for x in doc["results"]} == {"FQL", "LAC-S", "LAC-L"}
     assert "| FQL |" in (tmp_path / "r.md").read_text()
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "bench", "plot", str(tmp_path / "r.json"), "-o",
-                        str(tmp_path / "f.png")], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "bench", "plot", str(tmp_path / "r.json"), "-o", str(tmp_path / "f.png")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "no method has a score" in r.stderr
 
 
 def test_jax_backend_runs_the_same_graphs():
-    doc = run_latency([], baselines="FQL", backends=("jax",), protocol=Protocol(warmup=2, iters=20),
-                      hidden=(32,), progress=False)
+    doc = run_latency(
+        [], baselines="FQL", backends=("jax",), protocol=Protocol(warmup=2, iters=20), hidden=(32,), progress=False
+    )
     assert {r["method"] for r in doc["results"]} == {"FQL", "LAC-S", "LAC-L"}
     assert all(r["backend"] == "jax" and r["mean_ms"] > 0 for r in doc["results"])
 
@@ -100,8 +131,13 @@ def test_int8_artifact_is_timed_next_to_float_with_its_size(exported_runs, tmp_p
 
     run_dir = exported_runs["lac-s"]["run_dir"]
     int8, _ = export_policy(run_dir, "onnx", out=tmp_path / "p.int8.onnx", quantize="int8", gate_episodes=1)
-    doc = run_latency([exported_runs["lac-s"]["onnx"], int8], baselines="none", backends=("onnxruntime",),
-                      protocol=Protocol(warmup=2, iters=20), progress=False)
+    doc = run_latency(
+        [exported_runs["lac-s"]["onnx"], int8],
+        baselines="none",
+        backends=("onnxruntime",),
+        protocol=Protocol(warmup=2, iters=20),
+        progress=False,
+    )
     rows = {r["method"]: r for r in doc["results"] if "artifact" in r}
     assert set(rows) == {"LAC (tiny)", "LAC (tiny) int8"}
     assert rows["LAC (tiny) int8"]["precision"] == "int8" and rows["LAC (tiny)"]["precision"] == "float32"
@@ -125,8 +161,26 @@ def test_plot_from_run_directories_skips_unexported_runs_and_rereads_scores(expo
     bare.mkdir()
     (tmp_path / "tflite_only").mkdir()
     shutil.copy(run / "policy.tflite", tmp_path / "tflite_only" / "policy.tflite")
-    assert main(["bench", "plot", str(run), str(bare), str(tmp_path / "tflite_only"), "--warmup", "2",
-                 "--iters", "20", "--json", str(tmp_path / "lat.json"), "-o", str(tmp_path / "fig.png")]) == 0
+    assert (
+        main(
+            [
+                "bench",
+                "plot",
+                str(run),
+                str(bare),
+                str(tmp_path / "tflite_only"),
+                "--warmup",
+                "2",
+                "--iters",
+                "20",
+                "--json",
+                str(tmp_path / "lat.json"),
+                "-o",
+                str(tmp_path / "fig.png"),
+            ]
+        )
+        == 0
+    )
     out = capsys.readouterr().out
     assert f"skipped {bare}: no exported policy; export it with `lac export {bare}`" in out
     assert "only policy.tflite" in out and (tmp_path / "fig.png").stat().st_size > 1000

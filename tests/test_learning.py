@@ -8,7 +8,6 @@ The behaviour data are uniformly random actions, so the n-step target's fixed po
 critic's known answer, while the actor's known answer is the optimal action +1.
 """
 
-import jax
 import numpy as np
 
 from lac.agent import LAC
@@ -20,7 +19,7 @@ GAMMA, GOAL, STEP = 0.9, 0.9, 0.25
 
 def v_star(s):
     k = np.ceil(np.maximum(GOAL - s, 0.0) / STEP)
-    return -(1 - GAMMA ** k) / (1 - GAMMA)
+    return -(1 - GAMMA**k) / (1 - GAMMA)
 
 
 def nstep_fixed_point(s0, n, rollouts=4000, horizon=80, seed=1):
@@ -35,7 +34,7 @@ def nstep_fixed_point(s0, n, rollouts=4000, horizon=80, seed=1):
     alive = np.ones(rollouts, dtype=bool)
     for k in range(horizon):
         solved = s >= GOAL
-        total += np.where(alive & ~solved, -(GAMMA ** k), 0.0)
+        total += np.where(alive & ~solved, -(GAMMA**k), 0.0)
         alive &= ~solved
         a = np.ones(rollouts) if k % n == 0 else rng.uniform(-1, 1, rollouts)
         s = np.where(alive, np.clip(s + STEP * a, -1, 1), s)
@@ -51,27 +50,45 @@ def make_chain_data(episodes=400, length=30, seed=0):
         for t in range(length):
             solved = s >= GOAL
             a = rng.uniform(-1, 1)
-            obs.append([s]); act.append([a]); valids.append(True)
-            rew.append(0.0 if solved else -1.0); masks.append(0.0 if solved else 1.0)
+            obs.append([s])
+            act.append([a])
+            valids.append(True)
+            rew.append(0.0 if solved else -1.0)
+            masks.append(0.0 if solved else 1.0)
             s = float(np.clip(s + STEP * a, -1, 1))
             last.append(solved or t == length - 1)
             if solved:
                 break
-        obs.append([s]); act.append([0.0]); rew.append(0.0); masks.append(1.0); valids.append(False); last.append(False)
-    return OfflineDataset.from_trajectory_flags(np.array(obs), np.array(act), np.array(rew), np.array(masks),
-                                                np.array(valids), np.array(last))
+        obs.append([s])
+        act.append([0.0])
+        rew.append(0.0)
+        masks.append(1.0)
+        valids.append(False)
+        last.append(False)
+    return OfflineDataset.from_trajectory_flags(
+        np.array(obs), np.array(act), np.array(rew), np.array(masks), np.array(valids), np.array(last)
+    )
 
 
 def test_categorical_nstep_critic_and_actor_learn_the_chain():
     ds = make_chain_data()
-    cfg = make_config("tiny", env="puzzle-3x3-play-singletask-v0", gamma=GAMMA, n_step=4, alpha=0.01,
-                      batch_size=256, lr=1e-3, tau=0.01, num_atoms=41)
+    cfg = make_config(
+        "tiny",
+        env="puzzle-3x3-play-singletask-v0",
+        gamma=GAMMA,
+        n_step=4,
+        alpha=0.01,
+        batch_size=256,
+        lr=1e-3,
+        tau=0.01,
+        num_atoms=41,
+    )
     agent = LAC(cfg, obs_dim=1, act_dim=1, v_min=-1 / (1 - GAMMA), v_max=0.0)
     state = agent.init(0)
     sampler = NStepSampler(ds, cfg.n_step, GAMMA, cfg.batch_size, seed=0)
     update = agent.jit_update()
     for _ in range(3000):
-        state, info = update(state, sampler.sample())
+        state, _ = update(state, sampler.sample())
     s = np.linspace(-0.95, 0.85, 19, dtype=np.float32)[:, None]
     pi = np.asarray(agent.sample_actions(state.actor_params, s))
     q = np.asarray(agent.q_value(state.critic_params, s, pi))

@@ -13,8 +13,17 @@ def test_every_paper_singletask_name_parses(env, task):
     assert name.generatable == (not env.startswith(("antmaze", "humanoidmaze")))
 
 
-@pytest.mark.parametrize("bad", ["puzzle-3x3-singletask-v0", "puzzle-9x9-play-v0", "antmaze-large-play-v0",
-                                 "puzzle-3x3-play-singletask-task6-v0", "scene-play-v1", ""])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        "puzzle-3x3-singletask-v0",
+        "puzzle-9x9-play-v0",
+        "antmaze-large-play-v0",
+        "puzzle-3x3-play-singletask-task6-v0",
+        "scene-play-v1",
+        "",
+    ],
+)
 def test_unknown_names_are_refused_with_the_expected_form(bad):
     with pytest.raises(UnknownDatasetError, match="singletask"):
         parse(bad)

@@ -13,12 +13,12 @@ def counts(preset):
 
 
 def test_parameter_counts_of_the_presets():
-    s, l, td3 = counts("lac-s"), counts("lac-l"), counts("td3bc")
+    s, big, td3 = counts("lac-s"), counts("lac-l"), counts("td3bc")
     assert abs(s["critic"] - 2.15e6) / 2.15e6 < 0.01  # the paper's 32-layer critic: ~2.15M
-    assert s["critic"] == l["critic"]  # LAC-S and LAC-L share the critic
+    assert s["critic"] == big["critic"]  # LAC-S and LAC-L share the critic
     # [256]x2 on puzzle-3x3 (obs 55, act 5): 55*256+256 + 256*256+256 + 256*5+5
     assert s["actor"] == 55 * 256 + 256 + 256 * 256 + 256 + 256 * 5 + 5
-    assert l["actor"] == 55 * 512 + 512 + 3 * (512 * 512 + 512) + 512 * 5 + 5
+    assert big["actor"] == 55 * 512 + 512 + 3 * (512 * 512 + 512) + 512 * 5 + 5
     assert td3["critic"] < 0.1e6
 
 

@@ -18,15 +18,16 @@ def build(lengths, rng, p_terminal):
             valids.append(t < L)
             last.append(t == L - 1)
     a = np.zeros((len(obs), 1))
-    return OfflineDataset.from_trajectory_flags(np.array(obs, float), a, np.array(rew), np.array(masks),
-                                                np.array(valids), np.array(last))
+    return OfflineDataset.from_trajectory_flags(
+        np.array(obs, float), a, np.array(rew), np.array(masks), np.array(valids), np.array(last)
+    )
 
 
 def brute_force(ds, t, n, gamma):
     """Walk the window one step at a time."""
     G, k = 0.0, 0
     while True:
-        G += gamma ** k * ds.rewards[t + k]
+        G += gamma**k * ds.rewards[t + k]
         if ds.masks[t + k] == 0.0:  # terminal: no bootstrap
             return G, t + k + 1, 0.0, k + 1
         if t + k == ds.ends[t] or k + 1 == n:  # time limit / end of trajectory, or full window
@@ -35,8 +36,13 @@ def brute_force(ds, t, n, gamma):
 
 
 @settings(max_examples=60, deadline=None)
-@given(lengths=st.lists(st.integers(1, 12), min_size=1, max_size=6), n=st.integers(1, 6),
-       gamma=st.floats(0.5, 0.999), p_terminal=st.sampled_from([0.0, 0.1, 0.5]), seed=st.integers(0, 10_000))
+@given(
+    lengths=st.lists(st.integers(1, 12), min_size=1, max_size=6),
+    n=st.integers(1, 6),
+    gamma=st.floats(0.5, 0.999),
+    p_terminal=st.sampled_from([0.0, 0.1, 0.5]),
+    seed=st.integers(0, 10_000),
+)
 def test_nstep_matches_brute_force(lengths, n, gamma, p_terminal, seed):
     ds = build(lengths, np.random.default_rng(seed), p_terminal)
     sampler = NStepSampler(ds, n, gamma, batch_size=4, seed=seed)

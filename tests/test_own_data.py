@@ -30,18 +30,30 @@ def minari_root(tmp_path_factory):
         while not done:
             obs, _, term, trunc, _ = env.step(act(obs))
             done = term or trunc
-    env.create_dataset(DATASET_ID, algorithm_name="scripted swing-up + noise", author="lac tests",
-                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py",
-                       eval_env="Pendulum-v1", description="Pendulum swing-up logged with heavy action noise")
+    env.create_dataset(
+        DATASET_ID,
+        algorithm_name="scripted swing-up + noise",
+        author="lac tests",
+        author_email="tests@example.invalid",
+        code_permalink="tests/test_own_data.py",
+        eval_env="Pendulum-v1",
+        description="Pendulum swing-up logged with heavy action noise",
+    )
     # A dataset that declares the wrong action bounds for its environment ([-1, 1] for Pendulum's [-2, 2]).
     unit = gymnasium.spaces.Box(-1.0, 1.0, (1,), np.float32)
     env = minari.DataCollector(gymnasium.make("Pendulum-v1"), action_space=unit)
     env.reset(seed=0)
     for _ in range(200):
         env.step(np.clip(act(np.zeros(3)), -1, 1))
-    env.create_dataset("pendulum/unit-bounds-v0", algorithm_name="scripted", author="lac tests",
-                       author_email="tests@example.invalid", code_permalink="tests/test_own_data.py",
-                       eval_env="Pendulum-v1", description="declares [-1, 1] torques for Pendulum's [-2, 2]")
+    env.create_dataset(
+        "pendulum/unit-bounds-v0",
+        algorithm_name="scripted",
+        author="lac tests",
+        author_email="tests@example.invalid",
+        code_permalink="tests/test_own_data.py",
+        eval_env="Pendulum-v1",
+        description="declares [-1, 1] torques for Pendulum's [-2, 2]",
+    )
     yield root
     mp.undo()
 
@@ -67,7 +79,7 @@ def minari_as_npz(minari_root, tmp_path_factory):
 
 def test_minari_and_npz_routes_give_the_same_dataset_and_sampler_output(minari_root, minari_as_npz):
     env_a, a, info_a = own.load_own(f"minari:{DATASET_ID}", None, make_env=False)
-    env_b, b, info_b = own.load_own(str(minari_as_npz), "Pendulum-v1")
+    _, b, info_b = own.load_own(str(minari_as_npz), "Pendulum-v1")
     assert env_a is None and info_a["env_id"] == "Pendulum-v1" and info_b["env_id"] == "Pendulum-v1"
     assert info_a["action_space"] == info_b["action_space"] and info_a["action_space"]["high"] == [2.0]
     assert a.size == b.size == 800 and a.stats()["episodes"] == 4
@@ -85,9 +97,28 @@ def test_train_on_minari_evaluate_export_load_act(minari_root, tmp_path, capsys)
     from lac.cli import main
 
     run = tmp_path / "run"
-    rc = main(["train", "--dataset", f"minari:{DATASET_ID}", "--preset", "tiny", "--steps", "40", "--eval-every", "20",
-               "--eval-episodes", "2", "--log-every", "20", "--checkpoint-every", "40", "--run-dir", str(run),
-               "--no-progress"])
+    rc = main(
+        [
+            "train",
+            "--dataset",
+            f"minari:{DATASET_ID}",
+            "--preset",
+            "tiny",
+            "--steps",
+            "40",
+            "--eval-every",
+            "20",
+            "--eval-episodes",
+            "2",
+            "--log-every",
+            "20",
+            "--checkpoint-every",
+            "40",
+            "--run-dir",
+            str(run),
+            "--no-progress",
+        ]
+    )
     assert rc == 0
     summary = json.loads((run / "summary.json").read_text())
     ev = [json.loads(x) for x in (run / "eval.jsonl").read_text().splitlines()]
@@ -108,7 +139,10 @@ def test_train_on_minari_evaluate_export_load_act(minari_root, tmp_path, capsys)
     from_artifact = capsys.readouterr().out
     assert main(["eval", str(run), "--episodes", "2", "--seed", "5"]) == 0
     from_checkpoint = capsys.readouterr().out
-    assert "mean return" in from_artifact and from_artifact.split("mean return")[1] == from_checkpoint.split("mean return")[1]
+    assert (
+        "mean return" in from_artifact
+        and from_artifact.split("mean return")[1] == from_checkpoint.split("mean return")[1]
+    )
     assert main(["report", str(run)]) == 0
     assert f"{summary['return']:.1f}" in capsys.readouterr().out
 
@@ -134,7 +168,10 @@ def test_bad_own_data_is_refused_before_any_training_step(minari_root, tmp_path)
         (dict(dataset="minari:missing/thing-v0"), "local datasets: " + DATASET_ID),
         (dict(dataset="minari:pendulum/unit-bounds-v0"), r"differ from Pendulum-v1's"),
         (dict(dataset=str(_npz(tmp_path, "big", actions=acts * 2))), "outside the action space"),  # torques beyond 2
-        (dict(dataset=str(_npz(tmp_path, "wide", actions=np.concatenate([acts, acts], 1)))), "do not match Pendulum-v1"),
+        (
+            dict(dataset=str(_npz(tmp_path, "wide", actions=np.concatenate([acts, acts], 1)))),
+            "do not match Pendulum-v1",
+        ),
         (dict(dataset=str(good), eval_env="CartPole-v1"), "supported is a flat Box"),
         (dict(dataset=str(good), eval_env="MountainCarContinuous-v0"), "do not match MountainCarContinuous-v0"),
         (dict(dataset=str(good), eval_env="NoSuchEnv-v9"), "cannot make the evaluation environment"),
@@ -157,14 +194,24 @@ def test_without_an_eval_env_actions_must_be_in_unit_box_and_training_skips_eval
 
     path = _npz(tmp_path)
     with pytest.raises(TrajectoryDataError, match="Without --eval-env"):
-        train(make_config("tiny", dataset=str(path), steps=5, progress=False), run_dir=tmp_path / "r0",
-              log=lambda *_: None)
+        train(
+            make_config("tiny", dataset=str(path), steps=5, progress=False),
+            run_dir=tmp_path / "r0",
+            log=lambda *_: None,
+        )
     d = dict(np.load(path))
     d["actions"] = d["actions"] / 2
     np.savez(tmp_path / "unit.npz", **d)
     said = []
-    cfg = make_config("tiny", dataset=str(tmp_path / "unit.npz"), steps=10, eval_every=5, progress=False,
-                      log_every=5, checkpoint_every=10)
+    cfg = make_config(
+        "tiny",
+        dataset=str(tmp_path / "unit.npz"),
+        steps=10,
+        eval_every=5,
+        progress=False,
+        log_every=5,
+        checkpoint_every=10,
+    )
     assert cfg.env == "unit" and cfg.gamma == 0.99
     s = train(cfg, run_dir=tmp_path / "r1", log=said.append)
     assert s["evals"] == [] and any("training without evaluation" in m for m in said)
@@ -179,8 +226,17 @@ def test_learning_on_logged_pendulum_beats_the_noisy_behaviour(tmp_path):
     d = pendulum_trajectories(episodes=20, noise=1.0, random_prob=0.5, seed=0)
     data_return = float(d.pop("returns").mean())
     np.savez(tmp_path / "pendulum.npz", **d)
-    cfg = make_config("tiny", dataset=str(tmp_path / "pendulum.npz"), eval_env="Pendulum-v1", steps=2000,
-                      eval_every=2000, eval_episodes=5, log_every=500, checkpoint_every=2000, progress=False)
+    cfg = make_config(
+        "tiny",
+        dataset=str(tmp_path / "pendulum.npz"),
+        eval_env="Pendulum-v1",
+        steps=2000,
+        eval_every=2000,
+        eval_episodes=5,
+        log_every=500,
+        checkpoint_every=2000,
+        progress=False,
+    )
     s = train(cfg, run_dir=tmp_path / "run", log=lambda *_: None)
     learned = s["evals"][-1]["return_mean"]
     assert data_return < -600  # the behaviour is poor
@@ -190,10 +246,21 @@ def test_learning_on_logged_pendulum_beats_the_noisy_behaviour(tmp_path):
 def test_a_sweep_over_own_data_names_its_runs_by_the_spec_envs():
     from lac.sweep_spec import expand
 
-    cells = expand({"envs": ["pendulum"], "presets": ["tiny"], "seeds": [0, 1],
-                    "set": {"dataset": "logs.npz", "eval_env": "Pendulum-v1"}, "grid": {"alpha": [1.0, 10.0]}})
-    assert [c.name for c in cells] == ["pendulum-tiny-alpha1.0-s0", "pendulum-tiny-alpha1.0-s1",
-                                       "pendulum-tiny-alpha10.0-s0", "pendulum-tiny-alpha10.0-s1"]
+    cells = expand(
+        {
+            "envs": ["pendulum"],
+            "presets": ["tiny"],
+            "seeds": [0, 1],
+            "set": {"dataset": "logs.npz", "eval_env": "Pendulum-v1"},
+            "grid": {"alpha": [1.0, 10.0]},
+        }
+    )
+    assert [c.name for c in cells] == [
+        "pendulum-tiny-alpha1.0-s0",
+        "pendulum-tiny-alpha1.0-s1",
+        "pendulum-tiny-alpha10.0-s0",
+        "pendulum-tiny-alpha10.0-s1",
+    ]
     assert all(c.config["dataset"] == "logs.npz" and c.config["gamma"] == 0.99 for c in cells)
 
 

@@ -10,6 +10,7 @@ N, A, R = 4, 2, 200  # candidates, action size, rows (2 flipped actions of 2R co
 
 def _family(cand, scores):
     """Reference/exported pair as the export builds them: (obs, noise) -> action and -> candidates + scores."""
+
     def act(obs, noise):
         rows = obs[:, 0].astype(int)  # an observation is its row's index
         s = scores[rows]
@@ -36,8 +37,9 @@ def _gate(ref_scores, out_scores, out_cand=None, act_scores=None, seed=0, nan_ro
         chosen = out_act
         out_act = lambda o, z: np.where(np.isin(o[:, :1], nan_rows), np.nan, chosen(o, z))  # noqa: E731
     obs = np.arange(R, dtype=np.float64)[:, None] * np.ones((1, 3))
-    return selection_parity(ref_act, out_act, ref_scored, out_scored, obs, np.zeros((R, 1)), A, tol=1e-5, batch=64,
-                            singles=R)
+    return selection_parity(
+        ref_act, out_act, ref_scored, out_scored, obs, np.zeros((R, 1)), A, tol=1e-5, batch=64, singles=R
+    )
 
 
 def test_a_flip_between_two_candidates_whose_scores_tie_within_the_engines_error_passes():

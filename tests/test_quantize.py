@@ -72,8 +72,22 @@ def test_int8_cli_prints_the_gate(exported_runs, tmp_path):
     import sys
 
     out = tmp_path / "p.int8.onnx"
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "export", str(exported_runs["lac-s"]["run_dir"]),
-                        "--quantize", "int8", "--gate-episodes", "1", "--out", str(out)],
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lac.cli",
+            "export",
+            str(exported_runs["lac-s"]["run_dir"]),
+            "--quantize",
+            "int8",
+            "--gate-episodes",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "success gate over 1 episodes" in r.stdout and "int8 action error" in r.stdout and out.exists()

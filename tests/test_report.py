@@ -10,9 +10,20 @@ def config_from_command(cmd: str) -> Config:
 
 
 def test_reproduce_command_recreates_the_config(tmp_path):
-    cfg = make_config("lac-s", env="puzzle-3x3-play-singletask-task3-v0", steps=1234, support="scaled",
-                      actor_loss="rebrac", alpha=0.5, actor_hidden=(64, 32), seed=7, v_min=-5.0, v_max=1.0,
-                      progress=False, data_dir="/data/x")
+    cfg = make_config(
+        "lac-s",
+        env="puzzle-3x3-play-singletask-task3-v0",
+        steps=1234,
+        support="scaled",
+        actor_loss="rebrac",
+        alpha=0.5,
+        actor_hidden=(64, 32),
+        seed=7,
+        v_min=-5.0,
+        v_max=1.0,
+        progress=False,
+        data_dir="/data/x",
+    )
     cmd = reproduce_command(cfg, tmp_path / "r")
     back = config_from_command(cmd)
     expected = {k: v for k, v in cfg.__dict__.items() if k != "preset"}
@@ -48,13 +59,13 @@ def test_seed_means_group_runs_that_differ_only_in_the_seed(exported_runs, tmp_p
     evals = _copy_as_seed(src, tmp_path / "a", 0, 0.2)
     _copy_as_seed(src, tmp_path / "b", 1, 0.5)
     last = evals[-1]["step"]
-    rows = collect([tmp_path / "a", tmp_path / "b", exported_runs["lac-l"]["run_dir"]], at=(last, 10 ** 9))
-    groups = seed_means(rows, at=(last, 10 ** 9))
+    rows = collect([tmp_path / "a", tmp_path / "b", exported_runs["lac-l"]["run_dir"]], at=(last, 10**9))
+    groups = seed_means(rows, at=(last, 10**9))
     assert [g["seeds"] for g in groups] == [[0, 1], [0]]
     assert abs(groups[0]["success_at"][str(last)] - 35.0) < 1e-9
-    assert groups[0]["success_at"][str(10 ** 9)] is None  # no seed reached that step: no mean
+    assert groups[0]["success_at"][str(10**9)] is None  # no seed reached that step: no mean
     assert abs(groups[0]["score"] - 35.0) < 1e-9
-    text = markdown(rows, at=(last, 10 ** 9))
+    text = markdown(rows, at=(last, 10**9))
     assert "Mean over seeds" in text and "| 0, 1 | 35.0% | — | 35.0% |" in text
 
 
@@ -68,7 +79,9 @@ def test_last_logs_average_the_tail_of_the_metrics(exported_runs):
     (row,) = collect([run_dir])
     tail = metrics[-LAST_LOGS:]
     for k in DIAGNOSTICS:
-        assert abs(row["last_logs"][k] - sum(m[k] for m in tail) / len(tail)) < 1e-9 * max(1.0, abs(row["last_logs"][k]))
+        assert abs(row["last_logs"][k] - sum(m[k] for m in tail) / len(tail)) < 1e-9 * max(
+            1.0, abs(row["last_logs"][k])
+        )
     assert "| q_mean | target_mean |" in markdown([row])
 
 
@@ -77,12 +90,27 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
 
     def row(preset, seed, score, done=True):
         fam = preset.split("+")[0] if preset not in ("td3bc", "lac-s") else "deterministic"
-        return {"env": "puzzle-3x3-play-singletask-task1-v0", "preset": preset, "family": fam, "seed": seed,
-                "steps_done": 100 if done else 50, "steps_planned": 100, "score": score, "return_mean": -score,
-                "command": f"lac train --preset {preset} --seed {seed}"}
+        return {
+            "env": "puzzle-3x3-play-singletask-task1-v0",
+            "preset": preset,
+            "family": fam,
+            "seed": seed,
+            "steps_done": 100 if done else 50,
+            "steps_planned": 100,
+            "score": score,
+            "return_mean": -score,
+            "command": f"lac train --preset {preset} --seed {seed}",
+        }
 
-    rows = [row("fql", 0, 10.0), row("fql", 1, 20.0), row("fql+lac", 0, 40.0), row("fql+lac", 1, 60.0, done=False),
-            row("td3bc", 0, 30.0), row("lac-s", 0, 36.0), row("cac", 0, 5.0)]
+    rows = [
+        row("fql", 0, 10.0),
+        row("fql", 1, 20.0),
+        row("fql+lac", 0, 40.0),
+        row("fql+lac", 1, 60.0, done=False),
+        row("td3bc", 0, 30.0),
+        row("lac-s", 0, 36.0),
+        row("cac", 0, 5.0),
+    ]
     t = {r["family"]: r for r in table5(rows)}
     assert set(t) == {"fql", "deterministic", "cac"}
     assert t["fql"]["baseline"]["mean"] == 15.0 and t["fql"]["lac_critic"]["mean"] == 40.0  # unfinished seed out
@@ -91,7 +119,10 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
     text = table5_markdown(rows)
     assert "**+25.0**" in text and "not run" in text and "lac train --preset fql+lac --seed 1" in text
     # a grid variant of both presets is its own row, paired with the same variant
-    alpha = [{**row("fql", 0, 50.0), "method": "fql (alpha=3)"}, {**row("fql+lac", 0, 45.0), "method": "fql+lac (alpha=3)"}]
+    alpha = [
+        {**row("fql", 0, 50.0), "method": "fql (alpha=3)"},
+        {**row("fql+lac", 0, 45.0), "method": "fql+lac (alpha=3)"},
+    ]
     fql = [r for r in table5(rows + alpha) if r["family"] == "fql"]
     assert [(r["variant"], r["gain"]) for r in fql] == [("", 25.0), ("(alpha=3)", -5.0)]
     assert "| FQL (distilled flow) (alpha=3) |" in table5_markdown(rows + alpha)
@@ -125,9 +156,19 @@ def test_a_curve_legend_says_when_later_points_average_fewer_seeds():
 
 
 def _row(env, method, seed, score, steps_done=100, evals=((50, 0.0), (100, 0.0))):
-    return {"env": env, "method": method, "preset": method.split(" ")[0], "seed": seed, "score": score,
-            "steps_done": steps_done, "steps_planned": 100, "return_mean": -1.0, "evals": list(evals),
-            "run": f"{env}-{method}-{seed}", "started": True}
+    return {
+        "env": env,
+        "method": method,
+        "preset": method.split(" ")[0],
+        "seed": seed,
+        "score": score,
+        "steps_done": steps_done,
+        "steps_planned": 100,
+        "return_mean": -1.0,
+        "evals": list(evals),
+        "run": f"{env}-{method}-{seed}",
+        "started": True,
+    }
 
 
 def test_environment_row_is_mean_and_std_over_seeds_and_table3_compares_with_the_full_configuration(tmp_path):
@@ -135,9 +176,17 @@ def test_environment_row_is_mean_and_std_over_seeds_and_table3_compares_with_the
 
     t1, t2 = "puzzle-3x3-play-singletask-task1-v0", "puzzle-3x3-play-singletask-task2-v0"
     other = "cube-single-play-singletask-task1-v0"
-    rows = [_row(t1, "td3bc", 0, 10.0), _row(t1, "td3bc", 1, 30.0), _row(t2, "td3bc", 0, 50.0),
-            _row(t2, "td3bc", 1, 70.0), _row(t1, "lac-s", 0, 40.0), _row(t1, "lac-s", 1, 40.0),
-            _row(t2, "lac-s", 0, 60.0), _row(t2, "lac-s", 1, 60.0, steps_done=50), _row(other, "td3bc", 0, 5.0)]
+    rows = [
+        _row(t1, "td3bc", 0, 10.0),
+        _row(t1, "td3bc", 1, 30.0),
+        _row(t2, "td3bc", 0, 50.0),
+        _row(t2, "td3bc", 1, 70.0),
+        _row(t1, "lac-s", 0, 40.0),
+        _row(t1, "lac-s", 1, 40.0),
+        _row(t2, "lac-s", 0, 60.0),
+        _row(t2, "lac-s", 1, 60.0, steps_done=50),
+        _row(other, "td3bc", 0, 5.0),
+    ]
     t = sweep_tables(rows)
     # td3bc on puzzle: task means 20 and 60; per-seed task averages 30 and 50 -> 40 ± 10
     assert t["env_means"][("puzzle-3x3-play", "td3bc")] == 40.0

@@ -3,7 +3,6 @@ import subprocess
 import sys
 import textwrap
 
-import jax
 import numpy as np
 import onnx
 import pytest
@@ -76,7 +75,7 @@ BLOCKER = textwrap.dedent("""
 def test_runtime_works_with_jax_flax_tensorflow_blocked(exported_runs, fmt):
     code = BLOCKER + textwrap.dedent(f"""
         import numpy as np, lac, runtime
-        p = lac.load({str(exported_runs['lac-s'][fmt])!r})
+        p = lac.load({str(exported_runs["lac-s"][fmt])!r})
         a = p.act(np.zeros(55))
         assert a.shape == (5,) and a.dtype == np.float32
         print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'flax', 'tensorflow')))
@@ -100,21 +99,24 @@ def test_inputs_are_converted(exported_runs):
     assert p.act(x) in p.action_space
 
 
-@pytest.mark.parametrize("bad, err, match", [
-    (np.zeros(54), ValueError, r"shape \(54,\); expected \(55,\)"),
-    (np.zeros((2, 3, 55)), ValueError, r"shape \(2, 3, 55\)"),
-    (np.zeros((0, 55)), ValueError, "empty batch"),
-    (np.float32(1.0), ValueError, r"shape \(\)"),
-    (np.array(["a"] * 55), TypeError, "numeric"),
-    (np.zeros(55, dtype=complex), TypeError, "numeric"),
-    ([[0.0] * 55, [0.0] * 54], TypeError, "numeric array"),
-    (np.full(55, np.nan), ValueError, "NaN or inf"),
-    (np.r_[np.zeros(54), np.inf], ValueError, "NaN or inf"),
-    (None, TypeError, "numeric"),
-    (np.ones(55, dtype=bool), TypeError, "numeric"),
-    (np.ma.array(np.zeros(55), mask=[True] + [False] * 54), TypeError, "masked"),
-    (np.r_[np.zeros(54), 1e39], ValueError, "outside float32's range"),
-])
+@pytest.mark.parametrize(
+    "bad, err, match",
+    [
+        (np.zeros(54), ValueError, r"shape \(54,\); expected \(55,\)"),
+        (np.zeros((2, 3, 55)), ValueError, r"shape \(2, 3, 55\)"),
+        (np.zeros((0, 55)), ValueError, "empty batch"),
+        (np.float32(1.0), ValueError, r"shape \(\)"),
+        (np.array(["a"] * 55), TypeError, "numeric"),
+        (np.zeros(55, dtype=complex), TypeError, "numeric"),
+        ([[0.0] * 55, [0.0] * 54], TypeError, "numeric array"),
+        (np.full(55, np.nan), ValueError, "NaN or inf"),
+        (np.r_[np.zeros(54), np.inf], ValueError, "NaN or inf"),
+        (None, TypeError, "numeric"),
+        (np.ones(55, dtype=bool), TypeError, "numeric"),
+        (np.ma.array(np.zeros(55), mask=[True] + [False] * 54), TypeError, "masked"),
+        (np.r_[np.zeros(54), 1e39], ValueError, "outside float32's range"),
+    ],
+)
 def test_bad_input_is_a_clear_error(exported_runs, bad, err, match):
     p = lac.load(exported_runs["lac-s"]["onnx"])
     with pytest.raises(err, match=match):
@@ -161,16 +163,21 @@ def test_bad_files_are_clear_errors(exported_runs, tmp_path):
     # a valid ONNX model that is not a LAC policy
     x = onnx.helper.make_tensor_value_info("x", onnx.TensorProto.FLOAT, [None, 55])
     y = onnx.helper.make_tensor_value_info("y", onnx.TensorProto.FLOAT, [None, 55])
-    foreign = onnx.helper.make_model(onnx.helper.make_graph([onnx.helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y]),
-                                     opset_imports=[onnx.helper.make_opsetid("", 17)])
+    foreign = onnx.helper.make_model(
+        onnx.helper.make_graph([onnx.helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y]),
+        opset_imports=[onnx.helper.make_opsetid("", 17)],
+    )
     onnx.save(foreign, str(tmp_path / "foreign.onnx"))
     with pytest.raises(LoadError, match="not a LAC policy"):
         lac.load(tmp_path / "foreign.onnx")
     _rewrite_metadata(src, tmp_path / "future.onnx", lambda m: m.update(format_version=99))
     with pytest.raises(LoadError, match="format version 99"):
         lac.load(tmp_path / "future.onnx")
-    _rewrite_metadata(src, tmp_path / "lying.onnx", lambda m: m["observation_space"].update(
-        shape=[40], low=[-1.0] * 40, high=[1.0] * 40))
+    _rewrite_metadata(
+        src,
+        tmp_path / "lying.onnx",
+        lambda m: m["observation_space"].update(shape=[40], low=[-1.0] * 40, high=[1.0] * 40),
+    )
     with pytest.raises(LoadError, match="does not accept observations"):
         lac.load(tmp_path / "lying.onnx")
     with pytest.raises(LoadError, match="holds no exported policy"):
@@ -207,15 +214,23 @@ def test_rollout_in_gymnasium_env(exported_runs):
 
 
 def test_eval_cli_with_exported_policy(exported_runs):
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", "--policy", str(exported_runs["lac-s"]["onnx"]),
-                        "--episodes", "1"], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "eval", "--policy", str(exported_runs["lac-s"]["onnx"]), "--episodes", "1"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "success" in r.stdout
 
 
 @settings(max_examples=60, deadline=None)
-@given(batch=st.one_of(st.none(), st.integers(1, 9)), dtype=st.sampled_from([np.float32, np.float64, np.int32]),
-       scale=st.floats(0.0, 100.0), seed=st.integers(0, 1000), wrong=st.integers(-3, 3))
+@given(
+    batch=st.one_of(st.none(), st.integers(1, 9)),
+    dtype=st.sampled_from([np.float32, np.float64, np.int32]),
+    scale=st.floats(0.0, 100.0),
+    seed=st.integers(0, 1000),
+    wrong=st.integers(-3, 3),
+)
 def test_act_property(exported_runs, batch, dtype, scale, seed, wrong):
     p = lac.load(exported_runs["lac-s"]["onnx"]) if not hasattr(test_act_property, "p") else test_act_property.p
     test_act_property.p = p

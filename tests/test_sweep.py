@@ -83,8 +83,11 @@ def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir,
     assert {p: p.stat().st_mtime_ns for p in sweep_dir.glob("runs/*/checkpoints/*.msgpack")} == stamps
     assert table_from_report(sweep_dir) == pytest.approx(table_from_summaries(sweep_dir))
     ident = json.loads((sweep_dir / "sweep.json").read_text())["id"]
-    assert {(h["engine"], h["sweep_id"]) for m in sweep_dir.glob("runs/*/metadata.json")
-            for h in json.loads(m.read_text())["history"]} == {("local", ident)}
+    assert {
+        (h["engine"], h["sweep_id"])
+        for m in sweep_dir.glob("runs/*/metadata.json")
+        for h in json.loads(m.read_text())["history"]
+    } == {("local", ident)}
     text = report_sweep.sweep_markdown(report.collect(report_sweep.expand_run_dirs([sweep_dir])[0]), ["spec"])
     assert "Table 2 shape" in text and "Table 3 shape" in text and "seed 1" in text
 
@@ -114,8 +117,7 @@ def _pids_of(pattern):
 def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
     spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, grid="steps = [30, 300]", seeds="[0]")
     sweep_dir = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(sweep_dir), "--jobs", "2",
-           "--no-progress"]
+    cmd = [sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(sweep_dir), "--jobs", "2", "--no-progress"]
     driver = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     long_runs = ["task1-tiny-steps300-s0"]
     deadline = time.time() + 300
@@ -146,16 +148,23 @@ def test_kill_9_of_the_driver_and_of_a_run_then_rerun(tiny_data_dir, tmp_path):
 
 
 def test_a_failing_run_is_reported_and_the_others_finish(tiny_data_dir, tmp_path):
-    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, seeds="[0]",
-                      grid=f'data_dir = ["{tiny_data_dir}", "{tmp_path / "nowhere"}"]')
+    spec = write_spec(
+        tmp_path / "spec.toml",
+        tiny_data_dir,
+        seeds="[0]",
+        grid=f'data_dir = ["{tiny_data_dir}", "{tmp_path / "nowhere"}"]',
+    )
     result = run_sweep(spec, tmp_path / "sweep", progress=False, log=lambda *_: None)
     assert len(result["done"]) == 1 and len(result["failed"]) == 1
-    (name, error), = result["failed"].items()
+    ((name, error),) = result["failed"].items()
     assert "nowhere" in name and "is not in" in error  # the dataset error, from the run's log
     status = json.loads((tmp_path / "sweep" / "status.json").read_text())
     assert status[name]["attempts"] == 2 and status[name]["state"] == "failed"  # retried once
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(tmp_path / "sweep"),
-                        "--no-progress"], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "sweep", str(spec), "--dir", str(tmp_path / "sweep"), "--no-progress"],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 1 and "1 failed" in r.stdout and "is not in" in r.stdout
 
 
@@ -177,8 +186,11 @@ def test_a_run_directory_of_another_configuration_is_not_resumed_as_the_cell(tmp
     (run_dir / "config.json").write_text(json.dumps({**cell.config, "seed": 3}))
     (run_dir / "summary.json").write_text(json.dumps({"steps": cell.config["steps"], "score": 0.5}))  # "finished"
     result = run_sweep(spec, tmp_path / "sweep", progress=False, log=lambda *_: None)
-    assert result["done"] == [] and result["skipped"] == [] and "differs from this cell in seed" in \
-        result["failed"][cell.name]
+    assert (
+        result["done"] == []
+        and result["skipped"] == []
+        and "differs from this cell in seed" in result["failed"][cell.name]
+    )
     status = json.loads((tmp_path / "sweep" / "status.json").read_text())
     assert status[cell.name]["attempts"] == 1  # the spec allows a retry; it cannot help here
     assert json.loads((run_dir / "config.json").read_text())["seed"] == 3 and not (run_dir / "checkpoints").exists()
@@ -204,25 +216,27 @@ def test_an_unset_cac_horizon_matches_a_run_this_sweep_started_not_one_copied_in
     assert config_conflicts(cell, run, began(None), "this") == ["consistency_horizon"]  # a lac train run
     assert config_conflicts(cell, run, None, "this") == []  # no history: older runs cannot tell
     assert config_conflicts(cell, run, [{"from_step": 20_000, "sweep_id": "this"}], "this") == []
-    assert config_conflicts({**cell, "consistency_horizon": 500}, run, began("this"), "this") == \
-        ["consistency_horizon"]
+    assert config_conflicts({**cell, "consistency_horizon": 500}, run, began("this"), "this") == ["consistency_horizon"]
 
 
-@pytest.mark.parametrize("spec, match", [
-    ({"envs": [ENV], "set": {"n_stepp": 4}}, "n_stepp: not a Config field"),
-    ({"envs": [ENV], "grid": {"n_step": [0, 4]}}, "n_step must be >= 1"),
-    ({"envs": [ENV], "seeds": []}, "cross product is empty"),
-    ({"envs": [ENV], "grid": {"n_step": []}}, "non-empty list"),
-    ({"envs": [ENV], "set": {"seed": 3}}, "'seeds' list"),
-    ({"envs": [ENV], "steps": 10}, "unknown spec keys"),
-    ({"envs": ["nope-v0"]}, "unknown dataset"),
-    ({"presets": ["lac-s"]}, "needs 'envs'"),
-    ({"envs": [ENV], "presets": ["lac-xl"]}, "unknown preset"),
-    ({"envs": [ENV], "retries": -1}, "retries"),
-    ({"envs": [ENV], "set": {"steps": 1.5}}, "steps must be an integer, got 1.5"),
-    ({"envs": [ENV], "grid": {"actor_hidden": [[64, 64], [64.5]]}}, "actor_hidden must be a list of integers"),
-    ({"envs": [ENV], "set": {"lr": "fast"}}, "lr must be a number"),
-])
+@pytest.mark.parametrize(
+    "spec, match",
+    [
+        ({"envs": [ENV], "set": {"n_stepp": 4}}, "n_stepp: not a Config field"),
+        ({"envs": [ENV], "grid": {"n_step": [0, 4]}}, "n_step must be >= 1"),
+        ({"envs": [ENV], "seeds": []}, "cross product is empty"),
+        ({"envs": [ENV], "grid": {"n_step": []}}, "non-empty list"),
+        ({"envs": [ENV], "set": {"seed": 3}}, "'seeds' list"),
+        ({"envs": [ENV], "steps": 10}, "unknown spec keys"),
+        ({"envs": ["nope-v0"]}, "unknown dataset"),
+        ({"presets": ["lac-s"]}, "needs 'envs'"),
+        ({"envs": [ENV], "presets": ["lac-xl"]}, "unknown preset"),
+        ({"envs": [ENV], "retries": -1}, "retries"),
+        ({"envs": [ENV], "set": {"steps": 1.5}}, "steps must be an integer, got 1.5"),
+        ({"envs": [ENV], "grid": {"actor_hidden": [[64, 64], [64.5]]}}, "actor_hidden must be a list of integers"),
+        ({"envs": [ENV], "set": {"lr": "fast"}}, "lr must be a number"),
+    ],
+)
 def test_spec_errors_are_clear_before_any_run(spec, match):
     with pytest.raises(SweepSpecError, match=match):
         expand(spec)
@@ -230,8 +244,11 @@ def test_spec_errors_are_clear_before_any_run(spec, match):
 
 def test_spec_error_from_the_cli_starts_nothing(tmp_path):
     (tmp_path / "bad.toml").write_text(f'envs = ["{ENV}"]\n[grid]\ncritic = ["resmlp", "transformer"]\n')
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "sweep", str(tmp_path / "bad.toml"), "--dir",
-                        str(tmp_path / "sw")], capture_output=True, text=True)
+    r = subprocess.run(
+        [sys.executable, "-m", "lac.cli", "sweep", str(tmp_path / "bad.toml"), "--dir", str(tmp_path / "sw")],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 2 and "critic must be resmlp, mlp or mlp_ln" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "sw").exists()
 
@@ -263,8 +280,9 @@ def test_a_started_run_keeps_its_configuration_an_unstarted_one_may_change(tmp_p
     assert all(c.config["lr"] == 0.001 for c in cells2)
 
 
-@pytest.mark.parametrize("path", sorted((Path(__file__).parents[1] / "docs" / "sweeps").glob("*.toml")),
-                         ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path", sorted((Path(__file__).parents[1] / "docs" / "sweeps").glob("*.toml")), ids=lambda p: p.stem
+)
 def test_the_documented_sweep_specs_are_valid(path):
     from lac.sweep_spec import expand, read_spec
 
@@ -326,6 +344,7 @@ def test_a_started_cell_is_finished_only_at_the_sweeps_steps(exported_runs, tmp_
 def test_a_cac_sweep_whose_steps_are_raised_carries_its_runs_on(tiny_data_dir, tmp_path):
     """The legitimate case the configuration check must let through: this sweep started the CAC run (its horizon
     resolved to the first steps), then the spec's steps were raised; the run resumes and keeps its schedule."""
+
     def spec(steps):
         return (tmp_path / "cac.toml").write_text(f"""
 name = "c"
@@ -368,22 +387,32 @@ q_agg = "min"
 
 def test_a_run_started_under_nice_keeps_its_niceness_in_its_own_session():
     """A run is its own session (its own autogroup on Linux): ``nice lac sweep`` must still yield the CPU."""
-    code = ("import os; from lac.sweep_cell import keep_niceness; keep_niceness(); p = '/proc/self/autogroup'; "
-            "print(os.nice(0), open(p).read().split()[-1] if os.path.exists(p) else 'none')")
-    out = subprocess.run(["nice", "-n", "7", sys.executable, "-c", code], capture_output=True, text=True,
-                         start_new_session=True, check=True).stdout.split()
+    code = (
+        "import os; from lac.sweep_cell import keep_niceness; keep_niceness(); p = '/proc/self/autogroup'; "
+        "print(os.nice(0), open(p).read().split()[-1] if os.path.exists(p) else 'none')"
+    )
+    out = subprocess.run(
+        ["nice", "-n", "7", sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        start_new_session=True,
+        check=True,
+    ).stdout.split()
     want = str(min(19, os.nice(0) + 7))  # `nice -n 7` adds to the niceness the tests run at
     assert out[0] == want and out[1] in (want, "none"), out  # "none": no autogroups, the nice value alone counts
 
 
 def test_a_process_sharing_its_session_leaves_the_session_autogroup_alone(tmp_path):
     """Only a session leader renices its autogroup: a child of a shell must not renice the shell's session."""
-    code = ("import os, subprocess, sys; p = '/proc/self/autogroup'; "
-            "child = \"from lac.sweep_cell import keep_niceness; keep_niceness()\"; "
-            "subprocess.run(['nice', '-n', '7', sys.executable, '-c', child], check=True); "
-            "print(os.getsid(0) == os.getpid(), open(p).read().split()[-1] if os.path.exists(p) else 'none')")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, start_new_session=True,
-                         check=True).stdout.split()
+    code = (
+        "import os, subprocess, sys; p = '/proc/self/autogroup'; "
+        'child = "from lac.sweep_cell import keep_niceness; keep_niceness()"; '
+        "subprocess.run(['nice', '-n', '7', sys.executable, '-c', child], check=True); "
+        "print(os.getsid(0) == os.getpid(), open(p).read().split()[-1] if os.path.exists(p) else 'none')"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, start_new_session=True, check=True
+    ).stdout.split()
     assert out[0] == "True" and out[1] in ("0", "none"), out  # the leader's group keeps nice 0
 
 
@@ -394,9 +423,15 @@ def test_a_missing_dataset_is_generated_once_on_all_the_sweeps_cores_before_its_
     from lac.sweep import _generate_data
 
     calls = []
-    monkeypatch.setattr(lac.data.generate, "generate", lambda name, data_dir, **kw: calls.append((name.base, data_dir, kw)))
-    spec = {"envs": [ENV, "puzzle-3x3-play-singletask-task2-v0", "cube-single-play-singletask-task1-v0"],
-            "presets": ["tiny"], "seeds": [0, 1], "set": {"generate_data": True, "data_dir": str(tmp_path)}}
+    monkeypatch.setattr(
+        lac.data.generate, "generate", lambda name, data_dir, **kw: calls.append((name.base, data_dir, kw))
+    )
+    spec = {
+        "envs": [ENV, "puzzle-3x3-play-singletask-task2-v0", "cube-single-play-singletask-task1-v0"],
+        "presets": ["tiny"],
+        "seeds": [0, 1],
+        "set": {"generate_data": True, "data_dir": str(tmp_path)},
+    }
     cells = expand(spec)
     state = {c.name: "queued" for c in cells}
     for c in cells:
@@ -411,7 +446,9 @@ def test_a_missing_dataset_is_generated_once_on_all_the_sweeps_cores_before_its_
 
     lines = []
     _generate_data(cells, state, View(), lines.append)
-    assert calls == [("puzzle-3x3-play-v0", str(tmp_path), {"workers": len(os.sched_getaffinity(0)), "progress": False})]
+    assert calls == [
+        ("puzzle-3x3-play-v0", str(tmp_path), {"workers": len(os.sched_getaffinity(0)), "progress": False})
+    ]
     assert "generating puzzle-3x3-play-v0" in lines[0]
     calls.clear()
     no_gen = expand({**spec, "set": {"data_dir": str(tmp_path)}})

@@ -17,8 +17,16 @@ ENV = "puzzle-3x3-play-singletask-task1-v0"
 
 
 def tiny_cfg(data_dir, **kw):
-    base = dict(env=ENV, data_dir=str(data_dir), steps=60, eval_episodes=0, log_every=10,
-                checkpoint_every=20, progress=False, batch_size=32)
+    base = dict(
+        env=ENV,
+        data_dir=str(data_dir),
+        steps=60,
+        eval_episodes=0,
+        log_every=10,
+        checkpoint_every=20,
+        progress=False,
+        batch_size=32,
+    )
     base.update(kw)
     return make_config("tiny", **base)
 
@@ -37,7 +45,7 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, tiny_data_dir):
     for x, y in zip(leaves(a), leaves(b)):
         np.testing.assert_array_equal(x, y)
     # the logs of the resumed run have each step once
-    steps = [json.loads(l)["step"] for l in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
+    steps = [json.loads(ln)["step"] for ln in (tmp_path / "part" / "metrics.jsonl").read_text().splitlines()]
     assert steps == sorted(set(steps)) and steps[-1] == 60
     assert full["steps"] == 60
     # the metadata keeps one entry per start or resume: where it trained and from which step
@@ -52,8 +60,7 @@ def test_existing_run_dir_is_not_overwritten(tmp_path, tiny_data_dir):
         train(tiny_cfg(tiny_data_dir, steps=10), run_dir=tmp_path / "r", log=lambda *_: None)
 
 
-def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path, tiny_data_dir,
-                                                                                monkeypatch):
+def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(tmp_path, tiny_data_dir, monkeypatch):
     from lac.data.dataset import NStepSampler
 
     original = NStepSampler.sample
@@ -68,8 +75,7 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(
 
     monkeypatch.setattr(NStepSampler, "sample", poisoned)
     with pytest.raises(DivergenceError, match="non-finite loss at step 27") as e:
-        train(tiny_cfg(tiny_data_dir, checkpoint_every=10, log_every=5), run_dir=tmp_path / "nan",
-              log=lambda *_: None)
+        train(tiny_cfg(tiny_data_dir, checkpoint_every=10, log_every=5), run_dir=tmp_path / "nan", log=lambda *_: None)
     assert "ckpt_000000020" in str(e.value)
     ckpts = checkpoint.list_checkpoints(tmp_path / "nan" / "checkpoints")
     assert [p.name for p in ckpts][-1] == "ckpt_000000020.msgpack"
@@ -79,24 +85,45 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(
 
 def test_kill_9_at_any_moment_leaves_a_loadable_checkpoint(tmp_path, tiny_data_dir):
     run_dir = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "lac.cli", "train", "--preset", "tiny", "--env", ENV, "--data-dir",
-           str(tiny_data_dir), "--steps", "100000", "--checkpoint-every", "1", "--eval-episodes", "0",
-           "--log-every", "1", "--batch-size", "32", "--no-progress", "--run-dir", str(run_dir)]
+    cmd = [
+        sys.executable,
+        "-m",
+        "lac.cli",
+        "train",
+        "--preset",
+        "tiny",
+        "--env",
+        ENV,
+        "--data-dir",
+        str(tiny_data_dir),
+        "--steps",
+        "100000",
+        "--checkpoint-every",
+        "1",
+        "--eval-episodes",
+        "0",
+        "--log-every",
+        "1",
+        "--batch-size",
+        "32",
+        "--no-progress",
+        "--run-dir",
+        str(run_dir),
+    ]
     rng = np.random.default_rng(0)
     for attempt in range(3):
         if attempt:
-            cmd_now = cmd[:3] + ["--resume", str(run_dir), "--no-progress"]
+            cmd_now = [*cmd[:3], "--resume", str(run_dir), "--no-progress"]
         else:
             cmd_now = cmd
-        proc = subprocess.Popen(cmd_now, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                start_new_session=True)
+        proc = subprocess.Popen(cmd_now, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         deadline = time.time() + 120
         while time.time() < deadline and len(checkpoint.list_checkpoints(run_dir / "checkpoints")) < 2:
             time.sleep(0.05)
         time.sleep(rng.uniform(0.0, 0.5))
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-        _, state, step, path = restore(run_dir, make_env=False)
+        _, state, step, _ = restore(run_dir, make_env=False)
         assert step >= 1 and all(np.isfinite(x).all() for x in leaves(state))
         # old ones are pruned (a kill between a write and its pruning may leave keep + 1)
         assert len(checkpoint.list_checkpoints(run_dir / "checkpoints")) <= 3 + 1
@@ -104,19 +131,44 @@ def test_kill_9_at_any_moment_leaves_a_loadable_checkpoint(tmp_path, tiny_data_d
 
 def test_end_to_end_train_eval_checkpoint_resume_and_eval_from_run_dir(tmp_path, tiny_data_dir):
     run_dir = tmp_path / "e2e"
-    s = train(tiny_cfg(tiny_data_dir, steps=200, eval_every=100, eval_episodes=2, checkpoint_every=100),
-              run_dir=run_dir, log=lambda *_: None)
+    s = train(
+        tiny_cfg(tiny_data_dir, steps=200, eval_every=100, eval_episodes=2, checkpoint_every=100),
+        run_dir=run_dir,
+        log=lambda *_: None,
+    )
     assert [e["step"] for e in s["evals"]] == [100, 200]
     assert 0.0 <= s["score"] <= 1.0
-    for f in ("config.json", "metadata.json", "metrics.jsonl", "metrics.csv", "eval.jsonl", "summary.json",
-              "learning_curve.png"):
+    for f in (
+        "config.json",
+        "metadata.json",
+        "metrics.jsonl",
+        "metrics.csv",
+        "eval.jsonl",
+        "summary.json",
+        "learning_curve.png",
+    ):
         assert (run_dir / f).exists(), f
     meta = json.loads((run_dir / "metadata.json").read_text())
     assert meta["support"]["v_min"] < 0 and meta["dataset_stats"]["reward_min"] >= -9
     s2 = train(run_dir=run_dir, resume=True, steps=300, log=lambda *_: None)
     assert [e["step"] for e in s2["evals"]] == [100, 200, 300]
-    r = subprocess.run([sys.executable, "-m", "lac.cli", "eval", str(run_dir), "--episodes", "2", "--seed", "5",
-                        "--json", str(tmp_path / "ev.json")], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "lac.cli",
+            "eval",
+            str(run_dir),
+            "--episodes",
+            "2",
+            "--seed",
+            "5",
+            "--json",
+            str(tmp_path / "ev.json"),
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     ev = json.loads((tmp_path / "ev.json").read_text())
     assert ev["step"] == 300 and ev["episodes"] == 2 and 0.0 <= ev["success"] <= 1.0 and ev["seed"] == 5
@@ -190,8 +242,23 @@ def test_cli_resume_takes_bookkeeping_options_and_refuses_learning_ones(tmp_path
         err = capsys.readouterr().err
         assert "resume" in err and bad[0] in err, err
     assert json.loads((run_dir / "summary.json").read_text())["steps"] == 20  # refused before any step
-    assert main(["train", "--resume", str(run_dir), "--steps", "40", "--checkpoint-every", "5",
-                 "--keep-checkpoints", "10", "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "--resume",
+                str(run_dir),
+                "--steps",
+                "40",
+                "--checkpoint-every",
+                "5",
+                "--keep-checkpoints",
+                "10",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     cfg = json.loads((run_dir / "config.json").read_text())
     assert (cfg["steps"], cfg["checkpoint_every"], cfg["keep_checkpoints"]) == (40, 5, 10)
     assert len(checkpoint.list_checkpoints(run_dir / "checkpoints")) >= 5  # 25, 30, 35, 40 besides the old

@@ -1,4 +1,5 @@
-"""Users' trajectory files (D4RL-style keys) -> the compact dataset: every transition kept exactly, bad input refused."""
+"""Users' trajectory files (D4RL-style keys) -> the compact dataset: every transition kept exactly, bad input
+refused."""
 
 import numpy as np
 import pytest
@@ -31,9 +32,10 @@ def transitions(ds):
     """Every valid transition of a dataset through the sampler at n=1: (s, a, r, s', bootstrap)."""
     sampler = NStepSampler(ds, 1, 0.9, 1)
     b = sampler.gather(ds.valid_index)
-    return {(tuple(np.round(o, 5)), tuple(np.round(a, 5)), round(float(r), 5), tuple(np.round(o2, 5)), float(d) > 0)
-            for o, a, r, o2, d in zip(b["observations"], b["actions"], b["returns"], b["next_observations"],
-                                      b["discounts"])}
+    return {
+        (tuple(np.round(o, 5)), tuple(np.round(a, 5)), round(float(r), 5), tuple(np.round(o2, 5)), float(d) > 0)
+        for o, a, r, o2, d in zip(b["observations"], b["actions"], b["returns"], b["next_observations"], b["discounts"])
+    }
 
 
 def expected(d, with_next=True):
@@ -43,10 +45,13 @@ def expected(d, with_next=True):
         if not with_next and (d["timeouts"][t] or t == n - 1):
             continue  # no next state in the file
         nxt = d["next_observations"][t]
-        key = (tuple(np.round(d["observations"][t].astype(np.float32), 5)),
-               tuple(np.round(d["actions"][t].astype(np.float32), 5)),
-               round(float(np.float32(d["rewards"][t])), 5), tuple(np.round(nxt.astype(np.float32), 5)),
-               not d["terminals"][t])
+        key = (
+            tuple(np.round(d["observations"][t].astype(np.float32), 5)),
+            tuple(np.round(d["actions"][t].astype(np.float32), 5)),
+            round(float(np.float32(d["rewards"][t])), 5),
+            tuple(np.round(nxt.astype(np.float32), 5)),
+            not d["terminals"][t],
+        )
         out.add(key)
     return out
 
@@ -82,13 +87,13 @@ def test_nstep_windows_stop_at_episode_ends():
     for t in range(n):
         g, k = 0.0, 0
         while True:
-            g += 0.9 ** k * np.float32(d["rewards"][t + k])
+            g += 0.9**k * np.float32(d["rewards"][t + k])
             k += 1
             if d["terminals"][t + k - 1]:
                 disc = 0.0
                 break
             if d["timeouts"][t + k - 1] or t + k == n or k == 4:
-                disc = 0.9 ** k
+                disc = 0.9**k
                 break
         ref.append((g, disc))
     assert np.allclose(b["returns"], [g for g, _ in ref], atol=1e-4)
@@ -118,14 +123,17 @@ def test_a_float32_npy_directory_is_memory_mapped_not_copied(tmp_path):
     assert isinstance(base, np.memmap)
 
 
-@pytest.mark.parametrize("change, match", [
-    (lambda d: d.pop("timeouts"), "lacks the keys"),
-    (lambda d: d["observations"].__setitem__((3, 1), np.nan), "observations has a NaN or inf at row 3"),
-    (lambda d: d["rewards"].__setitem__(5, np.inf), "rewards has a NaN or inf at row 5"),
-    (lambda d: d.__setitem__("observations", d["observations"].reshape(len(d["rewards"]), 3, 1)), "flat vectors"),
-    (lambda d: d.__setitem__("actions", d["actions"][:-1]), "actions has"),
-    (lambda d: d["actions"].__setitem__((2, 0), 1.5), "outside the action space"),
-])
+@pytest.mark.parametrize(
+    "change, match",
+    [
+        (lambda d: d.pop("timeouts"), "lacks the keys"),
+        (lambda d: d["observations"].__setitem__((3, 1), np.nan), "observations has a NaN or inf at row 3"),
+        (lambda d: d["rewards"].__setitem__(5, np.inf), "rewards has a NaN or inf at row 5"),
+        (lambda d: d.__setitem__("observations", d["observations"].reshape(len(d["rewards"]), 3, 1)), "flat vectors"),
+        (lambda d: d.__setitem__("actions", d["actions"][:-1]), "actions has"),
+        (lambda d: d["actions"].__setitem__((2, 0), 1.5), "outside the action space"),
+    ],
+)
 def test_bad_input_is_a_clear_error_before_training(tmp_path, change, match):
     d = episodes(6)
     change(d)

@@ -24,9 +24,14 @@ class Family:
 
     def describe(self) -> dict:
         """What the run's metadata records of the family (docs/families.md has the reasons)."""
-        return {"name": self.name, "steps_at_inference": int(self.steps_at_inference),
-                "noise_shape": list(self.noise_shape()), "in_sample_value": self.in_sample,
-                "critic_at_inference": self.critic_at_inference, "choices": self.choices}
+        return {
+            "name": self.name,
+            "steps_at_inference": int(self.steps_at_inference),
+            "noise_shape": list(self.noise_shape()),
+            "in_sample_value": self.in_sample,
+            "critic_at_inference": self.critic_at_inference,
+            "choices": self.choices,
+        }
 
     choices = "DPG + BC through the critic; targets from the target actor"
 
@@ -89,11 +94,15 @@ class Generative(Family):
 def make_family(cfg, act_dim: int) -> Family:
     from lac.actors import cac, deterministic, fawac, fql, idql
 
-    classes = {"deterministic": deterministic.DPG, "fql": fql.FQL, "fawac": fawac.FAWAC, "idql": idql.IDQL,
-               "cac": cac.CAC}
+    classes = {
+        "deterministic": deterministic.DPG,
+        "fql": fql.FQL,
+        "fawac": fawac.FAWAC,
+        "idql": idql.IDQL,
+        "cac": cac.CAC,
+    }
     return classes[cfg.family](cfg, act_dim)
 
 
 def clip_action(a):
     return jnp.clip(a, -1.0, 1.0)
-

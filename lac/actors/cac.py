@@ -24,19 +24,20 @@ def karras_sigma(i, n):
 def num_levels(step, total_steps: int, final: int):
     """Consistency training's schedule N(k) = ceil(sqrt(k/K (N_final^2 - 4) + 4) - 1) + 1, from 2 to N_final."""
     frac = jnp.minimum(step / max(total_steps, 1), 1.0)
-    return (jnp.ceil(jnp.sqrt(frac * (final ** 2 - 4) + 4) - 1) + 1).astype(jnp.int32)
+    return (jnp.ceil(jnp.sqrt(frac * (final**2 - 4) + 4) - 1) + 1).astype(jnp.int32)
 
 
 def consistency_fn(net, obs, x, sigma):
     """f(s, x, sigma) = c_skip x + c_out F(s, c_in x, c_noise): the boundary condition f(x, sigma_min) = x."""
-    c_skip = SIGMA_DATA ** 2 / ((sigma - SIGMA_MIN) ** 2 + SIGMA_DATA ** 2)
-    c_out = (sigma - SIGMA_MIN) * SIGMA_DATA / jnp.sqrt(sigma ** 2 + SIGMA_DATA ** 2)
-    c_in = 1.0 / jnp.sqrt(sigma ** 2 + SIGMA_DATA ** 2)
+    c_skip = SIGMA_DATA**2 / ((sigma - SIGMA_MIN) ** 2 + SIGMA_DATA**2)
+    c_out = (sigma - SIGMA_MIN) * SIGMA_DATA / jnp.sqrt(sigma**2 + SIGMA_DATA**2)
+    c_in = 1.0 / jnp.sqrt(sigma**2 + SIGMA_DATA**2)
     return c_skip * x + c_out * net(obs, c_in * x, 0.25 * jnp.log(sigma))
 
 
 def consistency_loss(net, target_net, obs, actions, key, n):
-    """Consistency training, scaled as CAC: 100/(s_{i+1} - s_i) ||f(s, a + s_{i+1} z, s_{i+1}) - f^-(s, a + s_i z, s_i)||^2."""
+    """Consistency training, scaled as CAC:
+    100/(s_{i+1} - s_i) ||f(s, a + s_{i+1} z, s_{i+1}) - f^-(s, a + s_i z, s_i)||^2."""
     ki, kz = jax.random.split(key)
     i = jax.random.randint(ki, (*actions.shape[:-1], 1), 0, n - 1)
     z = jax.random.normal(kz, actions.shape)
@@ -52,15 +53,16 @@ def sampling_sigmas(steps: int) -> list[float]:
     return [SIGMA_MAX] if steps == 1 else [float(x) for x in np.linspace(2.0, SIGMA_MAX, steps)[::-1]]
 
 
-
 class CAC(Generative):
     """Inference: ``num_samples`` chains of ``consistency_sample_steps`` steps, the critic's argmax among
     them (one chain and one step: a single pass). Targets from the target (EMA) actor."""
 
     name = "cac"
-    choices = ("consistency training (scaled, 2 -> N levels) - alpha * Q / stopgrad(mean |Q|); maximum-Q "
-               "backup over 10 target-actor actions; the Polyak target actor is the consistency teacher; "
-               "inference: argmax of the target critic over num_samples multistep samples")
+    choices = (
+        "consistency training (scaled, 2 -> N levels) - alpha * Q / stopgrad(mean |Q|); maximum-Q "
+        "backup over 10 target-actor actions; the Polyak target actor is the consistency teacher; "
+        "inference: argmax of the target critic over num_samples multistep samples"
+    )
 
     @property
     def steps_at_inference(self):
@@ -84,7 +86,7 @@ class CAC(Generative):
         a = None
         for k, sigma in enumerate(sampling_sigmas(noise.shape[-2])):
             z = step_noise(noise, k)
-            x = sigma * z if a is None else a + (sigma ** 2 - SIGMA_MIN ** 2) ** 0.5 * z
+            x = sigma * z if a is None else a + (sigma**2 - SIGMA_MIN**2) ** 0.5 * z
             a = clip_action(consistency_fn(f, obs, x, jnp.float32(sigma)))
         return a
 
@@ -119,5 +121,9 @@ class CAC(Generative):
         pi = self.sample(params, obs, k_z)
         qv = q(obs, pi)
         q_loss = -self.cfg.alpha * jnp.mean(qv) / jax.lax.stop_gradient(jnp.mean(jnp.abs(qv)) + 1e-6)
-        return bc + q_loss, {"actor_q_loss": q_loss, "actor_bc_loss": bc,
-                             "bc_mse": jnp.mean((pi - actions) ** 2), "noise_levels": n.astype(jnp.float32)}
+        return bc + q_loss, {
+            "actor_q_loss": q_loss,
+            "actor_bc_loss": bc,
+            "bc_mse": jnp.mean((pi - actions) ** 2),
+            "noise_levels": n.astype(jnp.float32),
+        }

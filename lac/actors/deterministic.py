@@ -29,5 +29,6 @@ class DPG(Family):
     def loss(self, params, target_params, batch, key, q, adv, step=None):
         """Line 8: DPG with a BC term (eq. 5) through the (just updated) critic."""
         pi = self.act(params, batch["observations"])
-        return losses.actor_dpg_bc(q(batch["observations"], pi), pi, batch["actions"], self.cfg.alpha,
-                                   self.cfg.actor_loss)
+        return losses.actor_dpg_bc(
+            q(batch["observations"], pi), pi, batch["actions"], self.cfg.alpha, self.cfg.actor_loss
+        )

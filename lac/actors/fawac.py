@@ -20,8 +20,10 @@ class FAWAC(Generative):
     """In-sample: the advantage comes from an IQL-style value (the critic's expectile V), never from pi."""
 
     name = "fawac"
-    choices = ("advantage-weighted flow matching, w = min(exp(alpha * (Q_target - V)), 100); Q toward "
-               "G + gamma^n V(s'), V by expectile regression on Q_target (in-sample)")
+    choices = (
+        "advantage-weighted flow matching, w = min(exp(alpha * (Q_target - V)), 100); Q toward "
+        "G + gamma^n V(s'), V by expectile regression on Q_target (in-sample)"
+    )
     in_sample = True
 
     @property

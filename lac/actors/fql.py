@@ -9,7 +9,8 @@ from lac.actors import Generative, clip_action
 
 
 def flow_matching_loss(velocity, obs, actions, key, weights=None):
-    """Rectified-flow BC: E_t,x0 [w(s, a) || v(s, x_t, t) - (a - x0) ||^2] with x_t = (1 - t) x0 + t a (w = 1: plain BC)."""
+    """Rectified-flow BC: E_t,x0 [w(s, a) || v(s, x_t, t) - (a - x0) ||^2] with x_t = (1 - t) x0 + t a
+    (w = 1: plain BC)."""
     k0, kt = jax.random.split(key)
     x0 = jax.random.normal(k0, actions.shape)
     t = jax.random.uniform(kt, (*actions.shape[:-1], 1))
@@ -31,8 +32,10 @@ class FQL(Generative):
     """Inference: the one-step policy mu(s, z), one pass. Training: flow BC + alpha * distillation - Q."""
 
     name = "fql"
-    choices = ("flow BC (10 Euler steps) + alpha * distillation - mean Q of the one-step policy; "
-               "targets from the online one-step policy with fresh noise, as FQL")
+    choices = (
+        "flow BC (10 Euler steps) + alpha * distillation - mean Q of the one-step policy; "
+        "targets from the online one-step policy with fresh noise, as FQL"
+    )
 
     def init(self, key, obs):
         kf, ko = jax.random.split(key)
@@ -59,5 +62,9 @@ class FQL(Generative):
         distill = jnp.mean((mu - target) ** 2)
         q_loss = -jnp.mean(q(obs, clip_action(mu)))
         loss = bc + self.cfg.alpha * distill + q_loss
-        return loss, {"actor_q_loss": q_loss, "actor_bc_loss": bc, "distill_loss": distill,
-                      "bc_mse": jnp.mean((clip_action(mu) - actions) ** 2)}
+        return loss, {
+            "actor_q_loss": q_loss,
+            "actor_bc_loss": bc,
+            "distill_loss": distill,
+            "bc_mse": jnp.mean((clip_action(mu) - actions) ** 2),
+        }

@@ -12,7 +12,7 @@ from lac.actors import Generative, clip_action
 def vp_schedule(steps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> np.ndarray:
     """Variance-preserving betas for a T-step DDPM (the discretised VP SDE of Diffusion-QL/IDQL)."""
     t = np.arange(1, steps + 1)
-    alpha = np.exp(-beta_min / steps - 0.5 * (beta_max - beta_min) * (2 * t - 1) / steps ** 2)
+    alpha = np.exp(-beta_min / steps - 0.5 * (beta_max - beta_min) * (2 * t - 1) / steps**2)
     return (1.0 - alpha).astype(np.float32)
 
 
@@ -59,7 +59,6 @@ def per_candidate(obs, n: int):
     return obs[:, None, :] + jnp.zeros((n, 1), obs.dtype)
 
 
-
 def step_noise(noise, k: int):
     """``noise[..., k, :]`` as a static slice (a gather at a polymorphic batch does not convert to TFLite)."""
     return jax.lax.index_in_dim(noise, k, axis=noise.ndim - 2, keepdims=False)
@@ -69,8 +68,10 @@ class IDQL(Generative):
     """In-sample critic (IQL's expectile value); the actor is pure BC; the critic chooses at inference."""
 
     name = "idql"
-    choices = ("DDPM BC (VP schedule); Q toward G + gamma^n V(s'), V by expectile regression on Q_target "
-               "(in-sample); inference: argmax of the target critic over num_samples candidates")
+    choices = (
+        "DDPM BC (VP schedule); Q toward G + gamma^n V(s'), V by expectile regression on Q_target "
+        "(in-sample); inference: argmax of the target critic over num_samples candidates"
+    )
     in_sample = True
     critic_at_inference = True
 
@@ -83,8 +84,7 @@ class IDQL(Generative):
 
     def candidates(self, params, obs, noise):
         """(B, obs), (B, N, T, A) -> (B, N, A): N samples of the BC diffusion policy per observation."""
-        return ddpm_sample(self.field(params), per_candidate(obs, noise.shape[1]), noise,
-                           self.cfg.diffusion_steps)
+        return ddpm_sample(self.field(params), per_candidate(obs, noise.shape[1]), noise, self.cfg.diffusion_steps)
 
     def scored(self, params, obs, noise, q):
         cand = self.candidates(params, obs, noise)
@@ -94,6 +94,5 @@ class IDQL(Generative):
         return select_best(*self.scored(params, obs, noise, q))
 
     def loss(self, params, target_params, batch, key, q, adv, step=None):
-        loss = ddpm_loss(self.field(params), batch["observations"], batch["actions"], key,
-                         self.cfg.diffusion_steps)
+        loss = ddpm_loss(self.field(params), batch["observations"], batch["actions"], key, self.cfg.diffusion_steps)
         return loss, {"actor_bc_loss": loss}

@@ -26,16 +26,14 @@ class OfflineDataset:
     valid_index: np.ndarray = field(repr=False)  # indices of valid rows
 
     @classmethod
-    def from_compact(cls, d: dict[str, np.ndarray]) -> "OfflineDataset":
+    def from_compact(cls, d: dict[str, np.ndarray]) -> OfflineDataset:
         """Build from an OGBench compact dataset dict (``compact_dataset=True``: has ``valids``)."""
         valids = np.asarray(d["valids"]) > 0.5
         traj_last = (np.asarray(d["terminals"]) > 0.5) & valids
-        return cls.from_trajectory_flags(
-            d["observations"], d["actions"], d["rewards"], d["masks"], valids, traj_last
-        )
+        return cls.from_trajectory_flags(d["observations"], d["actions"], d["rewards"], d["masks"], valids, traj_last)
 
     @classmethod
-    def from_trajectory_flags(cls, observations, actions, rewards, masks, valids, traj_last) -> "OfflineDataset":
+    def from_trajectory_flags(cls, observations, actions, rewards, masks, valids, traj_last) -> OfflineDataset:
         """``traj_last[t]``: row ``t`` is the last transition of its trajectory (row ``t+1`` is its final state)."""
         valids = np.asarray(valids, dtype=bool)
         traj_last = np.asarray(traj_last, dtype=bool) & valids
@@ -118,8 +116,16 @@ class NStepSampler:
     dataset size.
     """
 
-    def __init__(self, dataset: OfflineDataset, n: int, gamma: float, batch_size: int, seed: int = 0,
-                 reward_scale: float = 1.0, reward_shift: float = 0.0):
+    def __init__(
+        self,
+        dataset: OfflineDataset,
+        n: int,
+        gamma: float,
+        batch_size: int,
+        seed: int = 0,
+        reward_scale: float = 1.0,
+        reward_shift: float = 0.0,
+    ):
         if n < 1:
             raise ValueError(f"n-step horizon must be >= 1, got {n}")
         self.ds = dataset

@@ -22,17 +22,19 @@ def controller(obs: np.ndarray) -> np.ndarray:
     if cos > 0.85:  # near the top: balance
         u = -(10.0 * theta + 2.0 * vel)
     else:  # E = 0.5 thetad^2 + 15 (cos - 1) is 0 upright at rest; dE/dt = 3 u thetad
-        energy = 0.5 * vel ** 2 + 15.0 * (cos - 1.0)
+        energy = 0.5 * vel**2 + 15.0 * (cos - 1.0)
         u = 2.0 * np.sign(vel if abs(vel) > 1e-3 else 1.0) * (-energy)
     return np.clip(np.array([u], np.float32), -MAX_TORQUE, MAX_TORQUE)
 
 
 def behaviour(rng: np.random.Generator, noise: float, random_prob: float):
     """The logged behaviour: the controller's torque with Gaussian noise, or a uniform one."""
+
     def act(obs):
         if rng.random() < random_prob:
             return rng.uniform(-MAX_TORQUE, MAX_TORQUE, 1).astype(np.float32)
         return np.clip(controller(obs) + noise * rng.standard_normal(1), -MAX_TORQUE, MAX_TORQUE).astype(np.float32)
+
     return act
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import json
+import multiprocessing as mp
 import os
 import shutil
 import sys
@@ -27,15 +28,13 @@ import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
 from pathlib import Path
-import multiprocessing as mp
 
 import numpy as np
 
-from lac.errors import UserError
-from lac.procs import die_with_parent
-
 from lac.atomic import atomic_savez, atomic_write_text
 from lac.data.names import DatasetName, dataset_files, parse
+from lac.errors import UserError
+from lac.procs import die_with_parent
 
 RECIPE_VERSION = 1
 SHARD_KEYS = ("observations", "actions", "terminals", "qpos", "qvel", "button_states")
@@ -95,8 +94,12 @@ def _make_env_and_oracles(env_name: str, recipe: Recipe):
 
 def _stack_probability(env_name: str, rng: np.random.RandomState) -> float:
     """Per-episode probability of stacking cubes, OGBench's values per cube count."""
-    ranges = {"cube-single": (0.0, 0.0), "cube-double": (0.0, 0.25), "cube-triple": (0.05, 0.35),
-              "cube-quadruple": (0.1, 0.5)}
+    ranges = {
+        "cube-single": (0.0, 0.0),
+        "cube-double": (0.0, 0.25),
+        "cube-triple": (0.05, 0.35),
+        "cube-quadruple": (0.1, 0.5),
+    }
     if env_name in ranges:
         lo, hi = ranges[env_name]
         return float(rng.uniform(lo, hi)) if hi > lo else lo
@@ -225,8 +228,8 @@ def generate(
     out_dir = train_path.parent
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out_dir, prefix=".lac-write-probe.", delete=True)
-        probe.close()
+        with tempfile.NamedTemporaryFile(dir=out_dir, prefix=".lac-write-probe.", delete=True):
+            pass
     except OSError as e:
         raise GenerationError(
             f"cannot write to data directory {out_dir}: {e.strerror or e}. "
@@ -242,16 +245,18 @@ def generate(
         try:
             fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            print(f"waiting for another process that is generating {name.base} in {out_dir}", file=sys.stderr,
-                  flush=True)
+            print(
+                f"waiting for another process that is generating {name.base} in {out_dir}", file=sys.stderr, flush=True
+            )
             fcntl.flock(lock, fcntl.LOCK_EX)
             if train_path.exists() and val_path.exists():
                 return train_path, val_path
         return _generate_locked(name, recipe, seed, workers, progress, train_path, val_path)
 
 
-def _generate_locked(name: DatasetName, recipe: Recipe, seed: int, workers: int, progress: bool,
-                     train_path: Path, val_path: Path) -> tuple[Path, Path]:
+def _generate_locked(
+    name: DatasetName, recipe: Recipe, seed: int, workers: int, progress: bool, train_path: Path, val_path: Path
+) -> tuple[Path, Path]:
     out_dir = train_path.parent
     train_eps, val_eps = recipe.train_episodes, recipe.val_episodes
     # Shards live in a directory keyed by the recipe, so a changed recipe never mixes with old shards.
@@ -273,8 +278,9 @@ def _generate_locked(name: DatasetName, recipe: Recipe, seed: int, workers: int,
         # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX
         # (multithreaded) has been imported, spawn is the safe choice.
         ctx = mp.get_context("spawn" if "jax" in sys.modules else "fork")
-        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent,
-                                 initargs=(os.getpid(),)) as pool:
+        with ProcessPoolExecutor(
+            max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
             futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
             try:
                 for fut in as_completed(futures):

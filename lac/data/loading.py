@@ -9,11 +9,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lac.errors import UserError
-
 from lac.data.dataset import OfflineDataset
 from lac.data.generate import generate, provenance_path, unavailable_message
 from lac.data.names import DatasetName, dataset_files, parse
+from lac.errors import UserError
 
 
 class DatasetError(UserError, RuntimeError):
@@ -60,19 +59,25 @@ def verify_digests(train_path: Path, val_path: Path) -> str:
         prov = json.loads(prov_path.read_text())
         recorded = {name: rec["sha256"] for name, rec in prov["files"].items()}
     except (ValueError, KeyError, TypeError, AttributeError) as e:
-        raise DatasetError(f"{prov_path} is corrupted ({type(e).__name__}: {e}); regenerate the dataset "
-                           f"(lac data generate ... --overwrite) or delete the provenance file if the data "
-                           f"files are official OGBench ones") from e
+        raise DatasetError(
+            f"{prov_path} is corrupted ({type(e).__name__}: {e}); regenerate the dataset "
+            f"(lac data generate ... --overwrite) or delete the provenance file if the data "
+            f"files are official OGBench ones"
+        ) from e
     for path in (train_path, val_path):
         if path.name not in recorded:
-            raise DatasetError(f"{prov_path} records no digest for {path.name}; regenerate the dataset "
-                               f"(lac data generate ... --overwrite)")
+            raise DatasetError(
+                f"{prov_path} records no digest for {path.name}; regenerate the dataset "
+                f"(lac data generate ... --overwrite)"
+            )
         actual = sha256_file(path)
         if actual != recorded[path.name]:
-            raise DatasetError(f"{path} failed its integrity check: sha256 {actual[:12]}... does not match "
-                               f"{recorded[path.name][:12]}... recorded in {prov_path.name} when it was generated. "
-                               f"The file is corrupted or was replaced: regenerate it (lac data generate "
-                               f"... --overwrite) or copy it again")
+            raise DatasetError(
+                f"{path} failed its integrity check: sha256 {actual[:12]}... does not match "
+                f"{recorded[path.name][:12]}... recorded in {prov_path.name} when it was generated. "
+                f"The file is corrupted or was replaced: regenerate it (lac data generate "
+                f"... --overwrite) or copy it again"
+            )
     return "verified"
 
 
@@ -85,15 +90,18 @@ def ensure_files(name: DatasetName, data_dir=None, generate_missing: bool = Fals
         raise DatasetError(unavailable_message(name, data_dir))
     if generate_missing:
         return generate(name, data_dir, **gen_kwargs)
-    have = "only " + (train.name if train.exists() else val.name) if (train.exists() or val.exists()) else "neither file"
+    have = (
+        "only " + (train.name if train.exists() else val.name) if (train.exists() or val.exists()) else "neither file"
+    )
     raise DatasetError(
         f"dataset {name.base} is not in {train.parent} ({have} of {train.name}, {val.name}). "
         f"Generate it with OGBench's oracles: lac data generate {name.base} --dir {train.parent}"
     )
 
 
-def load_singletask(dataset: str, data_dir=None, *, generate_missing: bool = False, make_env: bool = True,
-                    **gen_kwargs):
+def load_singletask(
+    dataset: str, data_dir=None, *, generate_missing: bool = False, make_env: bool = True, **gen_kwargs
+):
     """Load a singletask dataset: ``(env, train, val)`` with OGBench's rewards and masks.
 
     ``env`` is the singletask evaluation env (None when ``make_env`` is False).
@@ -119,7 +127,7 @@ def load_singletask(dataset: str, data_dir=None, *, generate_missing: bool = Fal
     env = fix_action_space(env)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
-    for split, d, path in (("train", train, train_path), ("val", val, val_path)):
+    for d, path in ((train, train_path), (val, val_path)):
         o, a = d["observations"], d["actions"]
         if o.ndim != 2 or o.shape[1] != obs_dim or a.ndim != 2 or a.shape[1] != act_dim:
             raise DatasetError(
@@ -141,8 +149,12 @@ def dataset_info(dataset: str, data_dir=None) -> dict:
     info: dict = {"dataset": name.base, "files": {}}
     for p in (train, val):
         shapes = check_file(p)
-        info["files"][str(p)] = {"bytes": os.path.getsize(p), "rows": int(shapes["observations"][0]),
-                                 "obs_dim": int(shapes["observations"][1]), "act_dim": int(shapes["actions"][1])}
+        info["files"][str(p)] = {
+            "bytes": os.path.getsize(p),
+            "rows": int(shapes["observations"][0]),
+            "obs_dim": int(shapes["observations"][1]),
+            "act_dim": int(shapes["actions"][1]),
+        }
     st_name = name if name.singletask else parse(name.singletask_name)
     _, tr, _ = load_singletask(st_name.singletask_name, data_dir, make_env=False)
     info["singletask"] = st_name.singletask_name

@@ -24,8 +24,9 @@ def _minari():
     try:
         import minari
     except ImportError as e:
-        raise MinariError("the minari package is not installed: pip install 'lac-rl[minari]' "
-                          "(or train from an .npz of trajectories)") from e
+        raise MinariError(
+            "the minari package is not installed: pip install 'lac-rl[minari]' (or train from an .npz of trajectories)"
+        ) from e
     return minari
 
 
@@ -37,9 +38,11 @@ def open_dataset(dataset_id: str):
         from minari.storage import get_dataset_path
 
         have = ", ".join(local) if local else "none"
-        raise MinariError(f"no local Minari dataset {dataset_id!r} in {get_dataset_path()} (local datasets: {have}). "
-                          f"Nothing is downloaded here; fetch it with Minari's own `minari download {dataset_id}` "
-                          f"or point MINARI_DATASETS_PATH at the folder that holds it")
+        raise MinariError(
+            f"no local Minari dataset {dataset_id!r} in {get_dataset_path()} (local datasets: {have}). "
+            f"Nothing is downloaded here; fetch it with Minari's own `minari download {dataset_id}` "
+            f"or point MINARI_DATASETS_PATH at the folder that holds it"
+        )
     return minari.load_dataset(dataset_id, download=False)
 
 
@@ -63,8 +66,10 @@ def recover_environment(dataset_id: str):
         with quiet_env_construction():
             return open_dataset(dataset_id).recover_environment(eval_env=True)
     except Exception as e:  # a missing package or an unregistered id
-        raise MinariError(f"minari:{dataset_id}: its environment cannot be made ({type(e).__name__}: {e}); install "
-                          f"what it needs or give --eval-env ID") from e
+        raise MinariError(
+            f"minari:{dataset_id}: its environment cannot be made ({type(e).__name__}: {e}); install "
+            f"what it needs or give --eval-env ID"
+        ) from e
 
 
 def load(dataset_id: str, progress: bool = False) -> tuple[OfflineDataset, object, object, tuple]:
@@ -96,21 +101,22 @@ def load(dataset_id: str, progress: bool = False) -> tuple[OfflineDataset, objec
             raise MinariError(f"{source}: its episodes hold more steps than its metadata's total_steps {steps}")
         o, a = np.asarray(ep.observations), np.asarray(ep.actions)
         if o.shape != (t + 1, obs.shape[1]) or a.shape != (t, act.shape[1]):
-            raise MinariError(f"{source}: episode {ep.id} has observations {o.shape} and actions {a.shape}; "
-                              f"expected ({t + 1}, {obs.shape[1]}) and ({t}, {act.shape[1]})")
+            raise MinariError(
+                f"{source}: episode {ep.id} has observations {o.shape} and actions {a.shape}; "
+                f"expected ({t + 1}, {obs.shape[1]}) and ({t}, {act.shape[1]})"
+            )
         for name, x in (("observations", o), ("actions", a), ("rewards", ep.rewards)):
             bad = first_nonfinite(np.asarray(x))
             if bad is not None:
                 raise MinariError(f"{source}: episode {ep.id} has a NaN or inf in its {name} at step {bad}")
-        obs[row:row + t + 1] = o
-        act[row:row + t] = a
-        rew[row:row + t] = ep.rewards
-        masks[row:row + t] = ~np.asarray(ep.terminations, bool)
-        valids[row:row + t] = True
+        obs[row : row + t + 1] = o
+        act[row : row + t] = a
+        rew[row : row + t] = ep.rewards
+        masks[row : row + t] = ~np.asarray(ep.terminations, bool)
+        valids[row : row + t] = True
         last[row + t - 1] = True  # the episode's end: a termination zeroes the bootstrap, anything else keeps it
         row += t + 1
     if row != rows:
         raise MinariError(f"{source}: its episodes hold {row - n_ep} steps, its metadata says {steps}")
     check_action_bounds(act[valids], act_space.low, act_space.high, source)
-    return (OfflineDataset.from_trajectory_flags(obs, act, rew, masks, valids, last), obs_space, act_space,
-            env_ids(ds))
+    return (OfflineDataset.from_trajectory_flags(obs, act, rew, masks, valids, last), obs_space, act_space, env_ids(ds))

@@ -113,7 +113,8 @@ def parse(name: str) -> DatasetName:
     expected_kind = "play" if env in MANIPULATION else "navigate"
     if kind != expected_kind:
         raise UnknownDatasetError(
-            f"unknown dataset {name!r}: {env} datasets are '{expected_kind}', e.g. '{env}-{expected_kind}-singletask-v0'"
+            f"unknown dataset {name!r}: {env} datasets are '{expected_kind}', "
+            f"e.g. '{env}-{expected_kind}-singletask-v0'"
         )
     task = m.group("task")
     singletask = "-singletask" in name

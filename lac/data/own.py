@@ -20,7 +20,7 @@ from lac.data.trajectories import TrajectoryDataError, box_dict, flat_box
 def label(dataset: str) -> str:
     """A short name for run directories: the Minari id or the file's stem, without slashes."""
     if dataset.startswith(minari_data.PREFIX):
-        name = dataset[len(minari_data.PREFIX):]
+        name = dataset[len(minari_data.PREFIX) :]
     else:
         p = Path(dataset)
         name = p.stem if p.suffix else p.name
@@ -31,7 +31,7 @@ def check_source(dataset: str) -> None:
     """A dataset source must be ``minari:<id>`` or a path (checked for existence when loading)."""
     if not isinstance(dataset, str) or not dataset.strip():
         raise TrajectoryDataError("dataset must be minari:<dataset_id> or a path to an .npz / .npy directory")
-    if dataset.startswith(minari_data.PREFIX) and not dataset[len(minari_data.PREFIX):]:
+    if dataset.startswith(minari_data.PREFIX) and not dataset[len(minari_data.PREFIX) :]:
         raise TrajectoryDataError("minari: needs a dataset id, e.g. minari:mujoco/pendulum/noisy-v0")
 
 
@@ -67,8 +67,9 @@ def to_env_action(a, low, high):
     return (hi + lo) / 2 + (hi - lo) / 2 * a
 
 
-def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress: bool = False
-             ) -> tuple[object, OfflineDataset, dict]:
+def load_own(
+    dataset: str, eval_env: str | None, make_env: bool = True, progress: bool = False
+) -> tuple[object, OfflineDataset, dict]:
     """``(env or None, dataset with actions in [-1, 1], info)`` for ``minari:<id>`` or a trajectory path.
 
     The evaluation environment is ``eval_env`` or, for Minari, the dataset's own (its evaluation
@@ -77,7 +78,7 @@ def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress
     check_source(dataset)
     env = None
     if dataset.startswith(minari_data.PREFIX):
-        did = dataset[len(minari_data.PREFIX):]
+        did = dataset[len(minari_data.PREFIX) :]
         ds, obs_space, act_space, (collect_id, eval_id) = minari_data.load(did, progress=progress)
         env_id = eval_env or eval_id or collect_id
         if make_env and eval_env is not None:
@@ -95,10 +96,16 @@ def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress
         high = act_space.high if act_space is not None else None
         arrays = trajectories.read_arrays(dataset)
         o, a = arrays["observations"], arrays["actions"]
-        if env is not None and o.ndim == 2 and a.ndim == 2 and (o.shape[1:] != obs_space.shape
-                                                               or a.shape[1:] != act_space.shape):
-            raise TrajectoryDataError(f"{dataset}: observations {o.shape[1:]} and actions {a.shape[1:]} do not match "
-                                      f"{env_id}'s spaces {obs_space.shape} and {act_space.shape}")
+        if (
+            env is not None
+            and o.ndim == 2
+            and a.ndim == 2
+            and (o.shape[1:] != obs_space.shape or a.shape[1:] != act_space.shape)
+        ):
+            raise TrajectoryDataError(
+                f"{dataset}: observations {o.shape[1:]} and actions {a.shape[1:]} do not match "
+                f"{env_id}'s spaces {obs_space.shape} and {act_space.shape}"
+            )
         if act_space is None:  # without an environment the actions must already be in [-1, 1]
             width = arrays["actions"].shape[1] if arrays["actions"].ndim == 2 else 1
             low, high = -np.ones(width), np.ones(width)
@@ -106,8 +113,10 @@ def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress
             ds = trajectories.from_arrays(arrays, dataset, low, high)
         except TrajectoryDataError as e:
             if act_space is None and "outside the action space" in str(e):
-                raise TrajectoryDataError(f"{e}. Without --eval-env the actions must lie in [-1, 1]; give the "
-                                          f"environment (--eval-env ID) and its action Box is used") from None
+                raise TrajectoryDataError(
+                    f"{e}. Without --eval-env the actions must lie in [-1, 1]; give the "
+                    f"environment (--eval-env ID) and its action Box is used"
+                ) from None
             raise
         if obs_space is None:
             from gymnasium.spaces import Box
@@ -118,12 +127,20 @@ def load_own(dataset: str, eval_env: str | None, make_env: bool = True, progress
         e_obs = flat_box(env.observation_space, "observation", env_id)
         e_act = flat_box(env.action_space, "action", env_id)
         if e_obs.shape != (ds.obs_dim,) or e_act.shape != (ds.act_dim,):
-            raise TrajectoryDataError(f"{dataset}: observations ({ds.obs_dim},) and actions ({ds.act_dim},) do not "
-                                      f"match {env_id}'s spaces {e_obs.shape} and {e_act.shape}")
+            raise TrajectoryDataError(
+                f"{dataset}: observations ({ds.obs_dim},) and actions ({ds.act_dim},) do not "
+                f"match {env_id}'s spaces {e_obs.shape} and {e_act.shape}"
+            )
         if not (np.allclose(e_act.low, act_space.low) and np.allclose(e_act.high, act_space.high)):
-            raise TrajectoryDataError(f"{dataset}: its action bounds [{act_space.low}, {act_space.high}] differ from "
-                                      f"{env_id}'s [{e_act.low}, {e_act.high}]")
+            raise TrajectoryDataError(
+                f"{dataset}: its action bounds [{act_space.low}, {act_space.high}] differ from "
+                f"{env_id}'s [{e_act.low}, {e_act.high}]"
+            )
     ds.actions = normalise_actions(ds.actions, act_space.low, act_space.high)
-    info = {"env_id": env_id, "observation_space": box_dict(obs_space), "action_space": box_dict(act_space),
-            "source": dataset}
+    info = {
+        "env_id": env_id,
+        "observation_space": box_dict(obs_space),
+        "action_space": box_dict(act_space),
+        "source": dataset,
+    }
     return env, ds, info

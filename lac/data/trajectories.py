@@ -36,23 +36,29 @@ def read_arrays(path) -> dict[str, np.ndarray]:
         files = {p.stem: p for p in path.glob("*.npy")}
         missing = [k for k in REQUIRED if k not in files]
         if missing:
-            raise TrajectoryDataError(f"{path} lacks {', '.join(f'{k}.npy' for k in missing)}; a trajectory "
-                                      f"directory holds one .npy per key: {', '.join(REQUIRED)} "
-                                      f"(and optionally next_observations)")
+            raise TrajectoryDataError(
+                f"{path} lacks {', '.join(f'{k}.npy' for k in missing)}; a trajectory "
+                f"directory holds one .npy per key: {', '.join(REQUIRED)} "
+                f"(and optionally next_observations)"
+            )
         return {k: np.load(files[k], mmap_mode="r", allow_pickle=False) for k in (*REQUIRED, *OPTIONAL) if k in files}
     if not path.exists():
         raise TrajectoryDataError(f"{path} does not exist")
     if path.suffix in (".h5", ".hdf5"):
         return _read_hdf5(path)
     if path.suffix != ".npz":
-        raise TrajectoryDataError(f"{path}: a trajectory file is an .npz, an .h5/.hdf5 (D4RL's layout) or a "
-                                  f"directory of .npy files, got {path.suffix or 'no suffix'}")
+        raise TrajectoryDataError(
+            f"{path}: a trajectory file is an .npz, an .h5/.hdf5 (D4RL's layout) or a "
+            f"directory of .npy files, got {path.suffix or 'no suffix'}"
+        )
     try:
         with np.load(path, allow_pickle=False) as z:
             missing = [k for k in REQUIRED if k not in z.files]
             if missing:
-                raise TrajectoryDataError(f"{path} lacks the keys {missing}; it has {sorted(z.files)}. A trajectory "
-                                          f"file needs {', '.join(REQUIRED)} (next_observations optional)")
+                raise TrajectoryDataError(
+                    f"{path} lacks the keys {missing}; it has {sorted(z.files)}. A trajectory "
+                    f"file needs {', '.join(REQUIRED)} (next_observations optional)"
+                )
             return {k: z[k] for k in (*REQUIRED, *OPTIONAL) if k in z.files}
     except TrajectoryDataError:
         raise
@@ -72,8 +78,10 @@ def _read_hdf5(path: Path) -> dict[str, np.ndarray]:
         with h5py.File(path, "r") as f:
             missing = [k for k in REQUIRED if k not in f]
             if missing:
-                raise TrajectoryDataError(f"{path} lacks the datasets {missing}; it has {sorted(f)}. A trajectory "
-                                          f"file needs {', '.join(REQUIRED)} (next_observations optional)")
+                raise TrajectoryDataError(
+                    f"{path} lacks the datasets {missing}; it has {sorted(f)}. A trajectory "
+                    f"file needs {', '.join(REQUIRED)} (next_observations optional)"
+                )
             return {k: np.asarray(f[k]) for k in (*REQUIRED, *OPTIONAL) if k in f}
     except TrajectoryDataError:
         raise
@@ -85,11 +93,14 @@ def _check(d: dict[str, np.ndarray], source: str) -> None:
     obs, act = d["observations"], d["actions"]
     n = len(obs)
     if obs.ndim != 2:
-        raise TrajectoryDataError(f"{source}: observations have shape {obs.shape}; flat vectors (N, obs_dim) are "
-                                  f"supported (a Box observation space)")
+        raise TrajectoryDataError(
+            f"{source}: observations have shape {obs.shape}; flat vectors (N, obs_dim) are "
+            f"supported (a Box observation space)"
+        )
     if act.ndim != 2:
-        raise TrajectoryDataError(f"{source}: actions have shape {act.shape}; expected (N, act_dim) (a Box "
-                                  f"action space)")
+        raise TrajectoryDataError(
+            f"{source}: actions have shape {act.shape}; expected (N, act_dim) (a Box action space)"
+        )
     if n == 0:
         raise TrajectoryDataError(f"{source} holds no steps")
     for k in ("actions", "rewards", "terminals", "timeouts", *[k for k in OPTIONAL if k in d]):
@@ -99,8 +110,9 @@ def _check(d: dict[str, np.ndarray], source: str) -> None:
         if d[k].ndim != 1:
             raise TrajectoryDataError(f"{source}: {k} has shape {d[k].shape}; expected ({n},)")
     if "next_observations" in d and d["next_observations"].shape != obs.shape:
-        raise TrajectoryDataError(f"{source}: next_observations {d['next_observations'].shape} vs observations "
-                                  f"{obs.shape}")
+        raise TrajectoryDataError(
+            f"{source}: next_observations {d['next_observations'].shape} vs observations {obs.shape}"
+        )
     for k in ("observations", "actions", "rewards", *[k for k in OPTIONAL if k in d]):
         bad = first_nonfinite(d[k])
         if bad is not None:
@@ -111,7 +123,7 @@ def first_nonfinite(a: np.ndarray, chunk: int = 1 << 20) -> int | None:
     """The first row with a non-finite value, in chunks (a memory-mapped array is never loaded whole)."""
     rows = max(1, chunk // max(1, int(np.prod(a.shape[1:]))))
     for i in range(0, len(a), rows):
-        block = np.asarray(a[i:i + rows], dtype=np.float64)
+        block = np.asarray(a[i : i + rows], dtype=np.float64)
         ok = np.isfinite(block).reshape(len(block), -1).all(axis=1)
         if not ok.all():
             return i + int(np.argmin(ok))
@@ -123,34 +135,44 @@ def flat_box(space, what: str, source: str):
     from gymnasium.spaces import Box
 
     if not isinstance(space, Box) or len(space.shape) != 1:
-        raise TrajectoryDataError(f"{source}: the {what} space is {space}; supported is a flat Box "
-                                  f"(a 1-D vector of floats)")
+        raise TrajectoryDataError(
+            f"{source}: the {what} space is {space}; supported is a flat Box (a 1-D vector of floats)"
+        )
     return space
 
 
 def box_dict(space) -> dict:
     """A Box as run metadata records it (float32: what the actor consumes and emits)."""
-    return {"shape": list(space.shape), "dtype": "float32",
-            "low": np.asarray(space.low).astype(float).tolist(), "high": np.asarray(space.high).astype(float).tolist()}
+    return {
+        "shape": list(space.shape),
+        "dtype": "float32",
+        "low": np.asarray(space.low).astype(float).tolist(),
+        "high": np.asarray(space.high).astype(float).tolist(),
+    }
 
 
 def check_action_bounds(act, low, high, source: str) -> None:
     """Actions must have the action space's dimension and lie in its Box (a clear error otherwise)."""
     lo, hi = np.asarray(low, np.float64), np.asarray(high, np.float64)
     if lo.shape != act.shape[1:]:
-        raise TrajectoryDataError(f"{source}: actions have {act.shape[1]} dimensions, the environment's action "
-                                  f"space {lo.shape[0] if lo.ndim else lo.shape}")
+        raise TrajectoryDataError(
+            f"{source}: actions have {act.shape[1]} dimensions, the environment's action "
+            f"space {lo.shape[0] if lo.ndim else lo.shape}"
+        )
     rows = max(1, (1 << 20) // max(1, act.shape[1]))
     for i in range(0, len(act), rows):
-        block = np.asarray(act[i:i + rows], np.float64)
+        block = np.asarray(act[i : i + rows], np.float64)
         out = np.flatnonzero(((block < lo - 1e-6) | (block > hi + 1e-6)).any(axis=1))
         if len(out):
-            raise TrajectoryDataError(f"{source}: actions lie outside the action space [{lo}, {hi}] (first at row "
-                                      f"{i + out[0]}: {block[out[0]]})")
+            raise TrajectoryDataError(
+                f"{source}: actions lie outside the action space [{lo}, {hi}] (first at row "
+                f"{i + out[0]}: {block[out[0]]})"
+            )
 
 
-def from_arrays(d: dict[str, np.ndarray], source: str = "<arrays>", action_low=None, action_high=None
-                ) -> OfflineDataset:
+def from_arrays(
+    d: dict[str, np.ndarray], source: str = "<arrays>", action_low=None, action_high=None
+) -> OfflineDataset:
     """Validate D4RL-style arrays (and actions against the Box bounds, if given) and build the dataset."""
     _check(d, source)
     act = d["actions"]
@@ -187,8 +209,10 @@ def from_arrays(d: dict[str, np.ndarray], source: str = "<arrays>", action_low=N
     valids = ~(last & ~term)
     valids[-1] = False
     if not valids.any():
-        raise TrajectoryDataError(f"{source}: no step has a next state (every episode is one step long and ends "
-                                  f"by a time limit); add next_observations")
+        raise TrajectoryDataError(
+            f"{source}: no step has a next state (every episode is one step long and ends "
+            f"by a time limit); add next_observations"
+        )
     flags = np.zeros(n, bool)
     flags[:-1] = (last[1:] & ~term[1:]) & valids[:-1]  # the step before a dropped end
     flags |= term
