@@ -194,11 +194,11 @@ def _convert(
 ) -> tuple[bytes, Callable]:
     """Model bytes and a batch runner; int8 when ``calibration`` is given (ONNX quantizes ``float_model``)."""
     if fmt == "onnx":
-        model = (
-            to_onnx_bytes(act, obs_dim, opset, noise_shape)
-            if calibration is None
-            else onnx_int8(float_model, calibration, INPUT_NAME)
-        )
+        if calibration is None:
+            model = to_onnx_bytes(act, obs_dim, opset, noise_shape)
+        else:
+            assert float_model is not None, "int8 ONNX quantizes the float model: pass float_model"
+            model = onnx_int8(float_model, calibration, INPUT_NAME)
         return model, _onnx_runner(model)
     model = to_tflite_bytes(act, obs_dim, calibration, noise_shape)
     return model, _tflite_runner(model)

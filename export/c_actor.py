@@ -559,6 +559,7 @@ long lac_act_batch(const float *obs, float *action, long n{extra_batch}) {{
 def _padded(op: _Op, block: int) -> int:
     if op.kind != "dense":
         return 0
+    assert op.weight is not None, "a dense op carries its weight"
     n_out = op.weight.shape[1]
     blk = _block_of(n_out, block)
     return -(-n_out // blk) * blk

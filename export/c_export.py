@@ -34,7 +34,7 @@ def default_c_path(base: Path, quantize: str | None) -> Path:
     return Path(base) / (f"policy.{quantize}.c" if quantize else "policy.c")
 
 
-def _source(source: Path, checkpoint_file, opset: int, parity_n: int):
+def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity_n: int):
     """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir)``."""
     from export.artifact import _actor_fn, export_policy
     from export.parity import parity_observations as draw
@@ -80,10 +80,10 @@ def _source(source: Path, checkpoint_file, opset: int, parity_n: int):
 
 
 def export_c(
-    source,
-    out=None,
+    source: str | Path,
+    out: str | Path | None = None,
     quantize: str | None = None,
-    checkpoint_file=None,
+    checkpoint_file: str | Path | None = None,
     opset: int = 20,
     parity_n: int = 1000,
     block: int = DEFAULT_BLOCK,
@@ -175,7 +175,7 @@ def _gate_and_write(
     from export.artifact import ExportError, ParityError, QuantizationGateError, _success_gate
     from runtime.native import NativeBackend, build
 
-    builds = []
+    builds: list[Path] = []
 
     def compile_and_run(precision: str, figures: dict | None):
         """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""

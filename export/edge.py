@@ -16,6 +16,7 @@ import shutil
 import subprocess
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -259,7 +260,9 @@ def run(target: str, exe: Path, timeout: float = 600) -> str:
 
 def parse_actions(stdout: str, act_dim: int) -> tuple[np.ndarray, np.ndarray, dict]:
     """``(return codes, actions float32, measurements)`` from a harness's output."""
-    codes, rows, extra = [], [], {}
+    codes: list[int] = []
+    rows: list[list[int]] = []
+    extra: dict[str, Any] = {}  # stack, ticks: int; calibration: (instructions, ticks); derived counts: float
     for line in stdout.splitlines():
         parts = line.split()
         if not parts:
@@ -293,7 +296,7 @@ def sizes(c_path: Path, work: Path, opt: str = "-O2") -> dict:
     if res.returncode != 0:
         raise EdgeError(f"compiling {c_path} for the Cortex-M4F failed: {res.stderr.strip()[:500]}")
     out = subprocess.run(["arm-none-eabi-size", "-A", str(obj)], capture_output=True, text=True, check=True).stdout
-    sec = {}
+    sec: dict[str, int] = {}
     for line in out.splitlines():
         parts = line.split()
         if len(parts) >= 2 and parts[0].startswith(".") and parts[1].isdigit():

@@ -11,11 +11,13 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import cast
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax.core.scope import VariableDict
 
 from export.converters import onnx_from_jax, tflite_from_jax
 
@@ -73,7 +75,15 @@ class MLP(nn.Module):
         return nn.Dense(self.out)(x)
 
 
-def build(spec: ReferenceSpec, obs_dim: int, act_dim: int, batch: int = 1, seed: int = 0):
+def _apply(net: nn.Module, params: VariableDict, x: jax.Array) -> jax.Array:
+    """``net.apply`` without mutable collections, which returns the output alone (flax types it as the output or
+    an ``(output, variables)`` pair)."""
+    return cast(jax.Array, net.apply(params, x))
+
+
+def build(
+    spec: ReferenceSpec, obs_dim: int, act_dim: int, batch: int = 1, seed: int = 0
+) -> tuple[Callable[..., jax.Array], tuple[np.ndarray, ...]]:
     """``(fn, example_inputs)``: ``fn(obs[B, obs_dim], noise?) -> action[B, act_dim]``, random weights.
 
     ``noise`` has shape ``[B * candidates, draws, act_dim]``.
@@ -84,12 +94,13 @@ def build(spec: ReferenceSpec, obs_dim: int, act_dim: int, batch: int = 1, seed:
         net = MLP(spec.hidden, act_dim * (2 if spec.kind == "gaussian" else 1))
         params = net.init(k_actor, obs)
 
-        def fn(o):
-            out = net.apply(params, o)
+        def det_fn(o: jax.Array) -> jax.Array:
+            out = _apply(net, params, o)
             return jnp.tanh(out[:, :act_dim])  # Gaussian: the mean action (deterministic evaluation)
 
-        return fn, (obs,)
+        return det_fn, (obs,)
 
+    assert spec.noise_shape is not None, f"a {spec.kind} actor consumes noise"
     n, k = spec.noise_shape
     net = MLP(spec.hidden, act_dim)
     params = net.init(k_actor, jnp.zeros((1, obs_dim + act_dim + 1)))
@@ -99,11 +110,11 @@ def build(spec: ReferenceSpec, obs_dim: int, act_dim: int, batch: int = 1, seed:
     alphas = 1.0 - betas
     alpha_bars = np.cumprod(alphas)
 
-    def network(o_rep, a, t):
+    def network(o_rep: jax.Array, a: jax.Array, t: float) -> jax.Array:
         t_col = jnp.full((a.shape[0], 1), t, jnp.float32)
-        return net.apply(params, jnp.concatenate([o_rep, a, t_col], axis=-1))
+        return _apply(net, params, jnp.concatenate([o_rep, a, t_col], axis=-1))
 
-    def fn(o, noise):
+    def fn(o: jax.Array, noise: jax.Array) -> jax.Array:
         b = o.shape[0]
         o_rep = jnp.repeat(o, n, axis=0)  # [B * N, obs_dim]
         a = noise[:, 0, :]
@@ -121,7 +132,8 @@ def build(spec: ReferenceSpec, obs_dim: int, act_dim: int, batch: int = 1, seed:
                     a = a + np.sqrt(betas[i]) * noise[:, spec.steps - i, :]
         a = jnp.clip(a, -1.0, 1.0)
         if n > 1:  # score the candidates with the critic, keep the best per observation
-            q = critic.apply(cparams, jnp.concatenate([o_rep, a], axis=-1)).reshape(b, n)
+            assert cparams is not None, "the critic is built when there are candidates"
+            q = _apply(critic, cparams, jnp.concatenate([o_rep, a], axis=-1)).reshape(b, n)
             best = jnp.argmax(q, axis=1)
             a = jnp.take_along_axis(a.reshape(b, n, act_dim), best[:, None, None], axis=1)[:, 0, :]
         return a

@@ -4,17 +4,26 @@
 ``runtime`` package, and the training side is imported only when its modules are used.
 """
 
+from __future__ import annotations
+
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing: ``import lac`` stays cheap
+if TYPE_CHECKING:
+    import os
+    from typing import Any
+
+    from runtime.policy import Policy
+
 __version__ = "0.1.0"
 
 
-def load(path, backend: str = "auto", threads: int = 1, **kwargs):
+def load(path: str | os.PathLike[str], backend: str = "auto", threads: int = 1, **kwargs: Any) -> Policy:
     """Load an exported LAC policy (``.onnx``, ``.tflite`` or a run directory); see :func:`runtime.load`."""
     from runtime.policy import load as _load
 
     return _load(path, backend=backend, threads=threads, **kwargs)
 
 
-def __getattr__(name):
+def __getattr__(name: str) -> Any:
     if name in ("LoadError", "Policy"):  # the runtime's, imported on first use
         import runtime.policy
 

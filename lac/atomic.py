@@ -10,12 +10,12 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 import numpy as np
 
 
-def atomic_write(path, write: Callable[[BinaryIO], None]) -> None:
+def atomic_write(path: str | os.PathLike[str], write: Callable[[BinaryIO], object]) -> None:
     """Call ``write(f)`` on a temporary file beside ``path``, then rename it onto ``path``."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -47,15 +47,16 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path, data: bytes) -> None:
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
     atomic_write(path, lambda f: f.write(data))
 
 
-def atomic_write_text(path, text: str) -> None:
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def atomic_savez(path, arrays: dict[str, np.ndarray], compressed: bool = True) -> None:
+def atomic_savez(path: str | os.PathLike[str], arrays: dict[str, np.ndarray], compressed: bool = True) -> None:
     """Write an ``.npz`` (no pickled objects) atomically."""
     save = np.savez_compressed if compressed else np.savez
-    atomic_write(path, lambda f: save(f, **arrays))
+    named: dict[str, Any] = arrays  # numpy's stub checks keyword arrays against its allow_pickle: bool
+    atomic_write(path, lambda f: save(f, **named))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, fields
-from typing import Literal
+from typing import Any, Literal
 
 from lac.errors import UserError
 
@@ -132,7 +132,7 @@ class Config:
             ),
             (len(self.actor_hidden) >= 1 and min(self.actor_hidden) >= 1, "actor_hidden needs >= 1 layer"),
             ((self.v_min is None) == (self.v_max is None), "give both v_min and v_max, or neither"),
-            (self.v_min is None or self.v_min < self.v_max, "v_min must be < v_max"),
+            (self.v_min is None or self.v_max is None or self.v_min < self.v_max, "v_min must be < v_max"),
             (self.eval_every >= 1 and self.log_every >= 1 and self.checkpoint_every >= 1, "intervals must be >= 1"),
             (self.eval_episodes >= 0 and self.keep_checkpoints >= 1, "eval_episodes >= 0, keep_checkpoints >= 1"),
         ]
@@ -254,7 +254,7 @@ FAMILY_ALPHA = {
 }
 
 
-def make_config(preset: str = "lac-s", **overrides) -> Config:
+def make_config(preset: str = "lac-s", **overrides: Any) -> Config:
     """A config from a preset, then explicit overrides; per-env defaults fill ``gamma``/``alpha``."""
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -294,9 +294,11 @@ def value_support(cfg: Config, reward_min: float, reward_max: float, num_subtask
     literal: the paper's ``[-1/(1-gamma), 0]`` on raw rewards; data: ``[r_min, r_max] / (1-gamma)``
     (with 0 inside); scaled: rewards divided by the number of subtasks, then the literal support.
     """
+    assert cfg.gamma is not None, "a resolved config has its gamma (resolve() fills it)"
     h = 1.0 / (1.0 - cfg.gamma)
     scale = 1.0 / num_subtasks if cfg.support == "scaled" else 1.0
     if cfg.v_min is not None:
+        assert cfg.v_max is not None, "validate() requires v_min and v_max together"
         return float(cfg.v_min), float(cfg.v_max), scale
     if cfg.support in ("literal", "scaled"):
         return -h, 0.0, scale

@@ -33,7 +33,10 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
+from io import TextIOWrapper
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lac.atomic import atomic_write_text
 from lac.errors import UserError
@@ -52,10 +55,15 @@ from lac.sweep_cell import (
 )
 from lac.sweep_spec import Cell, SweepSpecError, expand, read_spec
 
+if TYPE_CHECKING:
+    from lac.data.names import DatasetName
+
+Log = Callable[[str], object]
+
 # ---- the sweep directory ---------------------------------------------------------------------
 
 
-def prepare(spec_path, sweep_dir) -> tuple[list[Cell], dict]:
+def prepare(spec_path: str | os.PathLike[str], sweep_dir: str | os.PathLike[str]) -> tuple[list[Cell], dict]:
     """Validate the spec and write (or check) the sweep directory; return the cells and the spec."""
     spec, text = read_spec(spec_path)
     cells = expand(spec)
@@ -107,7 +115,7 @@ def _last_error(log: Path) -> str:
 class _View:
     """Live view: one bar over the sweep's gradient steps (its ETA is the sweep's), counts in the postfix."""
 
-    def __init__(self, cells: list[Cell], sweep_dir: Path, progress: bool):
+    def __init__(self, cells: list[Cell], sweep_dir: Path, progress: bool) -> None:
         self.cells, self.sweep_dir = cells, sweep_dir
         self.total = sum(c.config["steps"] for c in cells)
         self.bar = None
@@ -140,7 +148,7 @@ class _View:
         )
         self.bar.refresh()
 
-    def write(self, msg: str, log=print) -> None:
+    def write(self, msg: str, log: Log = print) -> None:
         (self.bar.write if self.bar is not None else log)(msg)
 
     def close(self) -> None:
@@ -156,8 +164,8 @@ def _read_status(sweep_dir: Path) -> dict:
 
 
 def run_sweep(
-    spec_path,
-    sweep_dir,
+    spec_path: str | os.PathLike[str],
+    sweep_dir: str | os.PathLike[str],
     engine: str = "local",
     jobs: int | None = None,
     cpus_per_run: int | None = None,
@@ -165,7 +173,7 @@ def run_sweep(
     address: str | None = None,
     progress: bool = True,
     poll: float = 1.0,
-    log=print,
+    log: Log = print,
 ) -> dict:
     """Run every unfinished cell; return ``{"done": [...], "failed": {name: error}, "skipped": [...]}``."""
     if engine not in ("local", "ray"):
@@ -228,12 +236,10 @@ def run_sweep(
     finally:
         view.close()
     done = [n for n, s in state.items() if s == "done"]
-    result = {"done": done, "failed": {n: failed[n] for n, s in state.items() if s == "failed"}, "skipped": skipped}
-    log(
-        f"sweep {sweep_dir}: {len(done)}/{len(cells)} runs done"
-        + (f", {len(result['failed'])} failed:" if result["failed"] else "")
-    )
-    for n, err in result["failed"].items():
+    failures = {n: failed[n] for n, s in state.items() if s == "failed"}
+    result = {"done": done, "failed": failures, "skipped": skipped}
+    log(f"sweep {sweep_dir}: {len(done)}/{len(cells)} runs done" + (f", {len(failures)} failed:" if failures else ""))
+    for n, err in failures.items():
         log(f"  {n}: {err} (log: {sweep_dir / 'logs' / (n + '.log')})")
     return result
 
@@ -242,13 +248,13 @@ def _cores() -> list[int]:
     return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
 
 
-def _generate_data(cells, state, view, log) -> None:
+def _generate_data(cells: list[Cell], state: dict[str, str], view: _View, log: Log) -> None:
     """Generate each missing dataset that queued runs would generate, once, on all the sweep's cores, before
     they start: otherwise the first run generates it on its own share while the others wait for it."""
     from lac.data.generate import generate
     from lac.data.names import dataset_files, parse
 
-    wanted = {}
+    wanted: dict[tuple[str, str | None], DatasetName] = {}
     for c in cells:
         cfg = c.config
         if state[c.name] != "queued" or not cfg.get("generate_data") or cfg.get("dataset") is not None:
@@ -268,14 +274,24 @@ def _generate_data(cells, state, view, log) -> None:
             view.write(f"could not generate {base}: {e}", log)
 
 
-def _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, poll) -> None:
+def _local(
+    cells: list[Cell],
+    sweep_dir: Path,
+    state: dict[str, str],
+    attempts: dict[str, int],
+    finish: Callable[[str, int], bool],
+    view: _View,
+    jobs: int | None,
+    cpus_per_run: int | None,
+    poll: float,
+) -> None:
     cores = _cores()
     if cpus_per_run is None:
         cpus_per_run = max(1, len(cores) // jobs) if jobs else 1
     jobs = jobs or max(1, len(cores) // cpus_per_run)
     # Each concurrent run gets its own share of the cores (pinned), and thread pools of that size.
     slots = [[cores[(i * cpus_per_run + k) % len(cores)] for k in range(cpus_per_run)] for i in range(jobs)]
-    running: dict[str, tuple[subprocess.Popen, int, object]] = {}
+    running: dict[str, tuple[subprocess.Popen[bytes], int, TextIOWrapper]] = {}
     free = list(range(jobs))
     order = [c.name for c in cells]
     try:
@@ -326,7 +342,18 @@ def _ray_task(sweep_dir: str, name: str, env: dict) -> int:
         ).returncode
 
 
-def _ray(cells, sweep_dir, state, attempts, finish, view, cpus_per_run, gpus_per_run, address, poll) -> None:
+def _ray(
+    cells: list[Cell],
+    sweep_dir: Path,
+    state: dict[str, str],
+    attempts: dict[str, int],
+    finish: Callable[[str, int], bool],
+    view: _View,
+    cpus_per_run: int,
+    gpus_per_run: float,
+    address: str | None,
+    poll: float,
+) -> None:
     try:
         import ray
     except ImportError as e:
@@ -337,7 +364,7 @@ def _ray(cells, sweep_dir, state, attempts, finish, view, cpus_per_run, gpus_per
     env = {**thread_env(int(max(1, cpus_per_run))), "LAC_SWEEP_ENGINE": "ray"}
     pending = {}
 
-    def submit(name):
+    def submit(name: str) -> None:
         attempts[name] += 1
         state[name] = "running"
         pending[task.remote(str(sweep_dir.resolve()), name, env)] = name

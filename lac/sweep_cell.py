@@ -15,6 +15,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from lac.errors import UserError
@@ -73,7 +74,7 @@ def cell_conflicts(run_dir: Path, cell_config: dict, sweep_id: str | None) -> li
     return config_conflicts(cell_config, json.loads((run_dir / "config.json").read_text()), history, sweep_id)
 
 
-def read_record(sweep_dir) -> dict:
+def read_record(sweep_dir: str | os.PathLike[str]) -> dict:
     """The sweep directory's ``sweep.json`` (its id, spec and resolved cells), as ``prepare`` wrote it."""
     record = Path(sweep_dir) / "sweep.json"
     if not record.exists():
@@ -81,16 +82,16 @@ def read_record(sweep_dir) -> dict:
     return json.loads(record.read_text())
 
 
-def sweep_id(sweep_dir) -> str | None:
+def sweep_id(sweep_dir: str | os.PathLike[str]) -> str | None:
     """The id ``prepare`` gave the sweep directory (a run's history records the sweep that trained it)."""
     return read_record(sweep_dir).get("id") if is_sweep_dir(sweep_dir) else None
 
 
-def load_cells(sweep_dir) -> list[Cell]:
+def load_cells(sweep_dir: str | os.PathLike[str]) -> list[Cell]:
     return [Cell(c["name"], c["config"]) for c in read_record(sweep_dir)["cells"]]
 
 
-def is_sweep_dir(path) -> bool:
+def is_sweep_dir(path: str | os.PathLike[str]) -> bool:
     return (Path(path) / "sweep.json").exists()
 
 
@@ -162,7 +163,7 @@ def keep_niceness() -> None:
             time.sleep(0.11)
 
 
-def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
+def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | None = None) -> int:
     """Train (or resume, or skip) one cell; the exit code of the ``_cell`` process."""
     keep_niceness()
     if cpus:
@@ -208,7 +209,9 @@ def run_cell(sweep_dir, name: str, cpus: list[int] | None = None) -> int:
     return 0
 
 
-def cell_command(sweep_dir, name: str, cpus: list[int] | None = None, parent: int | None = None) -> list[str]:
+def cell_command(
+    sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | None = None, parent: int | None = None
+) -> list[str]:
     cmd = [sys.executable, "-m", "lac.sweep_cell", "_cell", str(sweep_dir), name]
     if cpus:
         cmd += ["--cpus", ",".join(map(str, cpus))]
@@ -217,7 +220,7 @@ def cell_command(sweep_dir, name: str, cpus: list[int] | None = None, parent: in
     return cmd
 
 
-def main(argv=None) -> int:
+def main(argv: Sequence[str] | None = None) -> int:
     """``python -m lac.sweep_cell _cell SWEEP_DIR NAME [--cpus 0,1] [--parent PID]`` (the per-run process)."""
     import argparse
 

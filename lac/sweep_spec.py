@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import os
 import re
 import tomllib
 from pathlib import Path
@@ -31,7 +32,7 @@ class Cell:
 # ---- spec ------------------------------------------------------------------------------------
 
 
-def read_spec(path) -> tuple[dict, str]:
+def read_spec(path: str | os.PathLike[str]) -> tuple[dict, str]:
     path = Path(path)
     try:
         text = path.read_text()
@@ -43,7 +44,7 @@ def read_spec(path) -> tuple[dict, str]:
         raise SweepSpecError(f"{path} is not valid TOML: {e}") from e
 
 
-def _list(spec: dict, key: str, kind, default=None) -> list:
+def _list(spec: dict, key: str, kind: type, default: list | None = None) -> list:
     value = spec.get(key, default)
     if value is None:
         raise SweepSpecError(f"the spec needs {key!r} (a list)")
@@ -59,7 +60,7 @@ def _short_env(env: str) -> str:
     return re.sub(r"-v\d+$", "", s)
 
 
-def _token(value) -> str:
+def _token(value: object) -> str:
     if isinstance(value, (list, tuple)):
         return "x".join(map(str, value))
     return re.sub(r"[^A-Za-z0-9.+-]", "_", str(value))

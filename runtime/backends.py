@@ -7,27 +7,69 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import threading
+import weakref
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 
 from runtime.integrity import IntegrityError, json_digest_ok, onnx_digest_state, sha256_bytes
 
+if TYPE_CHECKING:
+    from ai_edge_litert.interpreter import Interpreter
+
 METADATA_KEY = "lac_policy"
+
+Act1 = Callable[..., np.ndarray | None]
+"""A batch-1 call path: ``act1(obs)`` (``act1(obs, noise)`` for a stochastic actor) -> action, or None."""
 
 
 class BackendError(Exception):
     """A model file the engine cannot use; the message names the file."""
 
 
-def sidecar_path(tflite_path) -> Path:
+def sidecar_path(tflite_path: str | os.PathLike[str]) -> Path:
     """The JSON description beside a ``.tflite`` file."""
     return Path(str(tflite_path) + ".json")
 
 
 CHECK_NAME = "input_check"  # optional second output: sum(obs - obs) per row, 0 iff the row is finite
 NOISE_NAME = "noise"  # second input of a stochastic family's graph: standard-normal noise per observation
+
+_F = TypeVar("_F", bound=Callable[..., object])
+_KEPT: weakref.WeakKeyDictionary[Callable[..., object], tuple[object, ...]] = weakref.WeakKeyDictionary()
+
+
+def keep_alive(fn: _F, *objects: object) -> _F:
+    """``fn`` itself, with ``objects`` held for as long as ``fn`` lives (buffers an engine reads by address, the
+    bindings that share them): nothing is added to the call."""
+    _KEPT[fn] = objects
+    return fn
+
+
+class Engine(Protocol):
+    """What a Policy uses of a backend (OnnxBackend, LiteRTBackend, NativeBackend)."""
+
+    allow_nonfinite: bool
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def metadata(self) -> dict[str, Any] | None: ...
+
+    @property
+    def integrity(self) -> str: ...
+
+    @property
+    def noise_shape(self) -> tuple[int, ...]: ...
+
+    def run(self, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray: ...
+
+    def act1(self, obs: np.ndarray, *noise: np.ndarray) -> np.ndarray | None: ...
 
 
 class _PerThread:
@@ -40,20 +82,32 @@ class _PerThread:
     """
 
     allow_nonfinite = False
+    integrity: str  # "verified", "absent" or "unverified"; set by from_path
 
     def _init_threads(self) -> None:
         self._tls = threading.local()
 
-    def act1(self, obs: np.ndarray, *noise):
+    def act1(self, obs: np.ndarray, *noise: np.ndarray) -> np.ndarray | None:
         try:
             f = self._tls.act1
         except AttributeError:
             f = self._tls.act1 = self._make_act1()
         return f(obs, *noise)
 
-    noise_shape: tuple = ()  # per observation; () for a deterministic actor
+    def _make_act1(self) -> Act1:
+        """This thread's batch-1 call path (made on its first call)."""
+        raise NotImplementedError
 
-    def _wrap(self, x0, y0, c0, invoke, z0=None):
+    noise_shape: tuple[int, ...] = ()  # per observation; () for a deterministic actor
+
+    def _wrap(
+        self,
+        x0: np.ndarray,
+        y0: np.ndarray,
+        c0: np.ndarray | None,
+        invoke: Callable[[], object],
+        z0: np.ndarray | None = None,
+    ) -> Act1:
         """The hot path around one bound input row ``x0``, output row ``y0`` and check cell ``c0``;
         with a noise row ``z0`` the call is ``act1(obs, noise)``."""
         act1 = self._wrap_obs(x0, y0, c0, invoke)
@@ -61,29 +115,31 @@ class _PerThread:
             return act1
         copyto = np.copyto
 
-        def act1_noise(obs, z):
+        def act1_noise(obs: np.ndarray, z: np.ndarray) -> np.ndarray | None:
             copyto(z0, z)
             return act1(obs)
 
         return act1_noise
 
-    def _wrap_obs(self, x0, y0, c0, invoke):
+    def _wrap_obs(
+        self, x0: np.ndarray, y0: np.ndarray, c0: np.ndarray | None, invoke: Callable[[], object]
+    ) -> Callable[[np.ndarray], np.ndarray | None]:
         copyto, isfinite = np.copyto, math.isfinite
         if self.allow_nonfinite:
 
-            def act1(obs):
+            def act1(obs: np.ndarray) -> np.ndarray | None:
                 copyto(x0, obs)
                 invoke()
                 return y0.copy()  # the engine reuses its buffer on the next call
         elif c0 is not None:  # the graph computes the finiteness check
 
-            def act1(obs):
+            def act1(obs: np.ndarray) -> np.ndarray | None:
                 copyto(x0, obs)
                 invoke()
                 return y0.copy() if c0[0] == 0.0 else None
         else:  # checked after the copy, on the float32 row the engine reads (a float64 beyond float32 is inf)
 
-            def act1(obs):
+            def act1(obs: np.ndarray) -> np.ndarray | None:
                 copyto(x0, obs)
                 if not isfinite(x0.dot(x0)) and not np.isfinite(x0).all():
                     return None
@@ -103,7 +159,7 @@ class OnnxBackend(_PerThread):
 
     name = "onnxruntime"
 
-    def __init__(self, model: bytes, threads: int = 1, source: str = "<bytes>"):
+    def __init__(self, model: bytes, threads: int = 1, source: str = "<bytes>") -> None:
         try:
             import onnxruntime as ort
         except ImportError as e:  # pragma: no cover - part of the base install
@@ -121,16 +177,16 @@ class OnnxBackend(_PerThread):
         self._ort = ort
         props = self.session.get_modelmeta().custom_metadata_map
         try:
-            self.metadata = json.loads(props[METADATA_KEY]) if METADATA_KEY in props else None
+            self.metadata: dict[str, Any] | None = json.loads(props[METADATA_KEY]) if METADATA_KEY in props else None
         except ValueError as e:
             raise BackendError(f"{source} carries an unreadable LAC description ({e})") from e
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         self.input_name = inputs[0].name
         noise = [i for i in inputs[1:] if i.name == NOISE_NAME]
-        self.noise_name = noise[0].name if noise else None
+        self.noise_name: str | None = noise[0].name if noise else None
         self.noise_shape = tuple(int(d) for d in noise[0].shape[1:]) if noise else ()
         self.output_name = outputs[0].name
-        self.check_name = next((o.name for o in outputs[1:] if o.name == CHECK_NAME), None)
+        self.check_name: str | None = next((o.name for o in outputs[1:] if o.name == CHECK_NAME), None)
         if self.metadata is not None and self.metadata.get("precision", "float32") != "float32":
             # A quantized graph reads its input through QuantizeLinear, which maps NaN and inf to numbers: its
             # input_check output is not the input's (int8 artifacts exported before this fix carry one).
@@ -162,12 +218,12 @@ class OnnxBackend(_PerThread):
 
     def run(self, x: np.ndarray, noise: np.ndarray | None = None) -> np.ndarray:
         """A C-contiguous float32 batch ``(B, obs_dim)`` (and its noise ``(B, *noise_shape)``) -> ``(B, act_dim)``."""
-        feed = {self.input_name: x}
+        feed: dict[str, np.ndarray | None] = {self.input_name: x}
         if self.noise_name is not None:
             feed[self.noise_name] = noise
         return self.session.run(self._outputs, feed, self._run_options)[0]
 
-    def _make_act1(self):
+    def _make_act1(self) -> Act1:
         ort = self._ort
         in_shape = self.session.get_inputs()[0].shape
         out_shape = self.session.get_outputs()[0].shape
@@ -189,16 +245,15 @@ class OnnxBackend(_PerThread):
         if c_run is not None and hasattr(c_run, "run_with_iobinding") and c_binding is not None:
             run_c = c_run.run_with_iobinding
 
-            def invoke():
+            def invoke() -> None:
                 run_c(c_binding, opts)
         else:  # the public call: about 1 us more
 
-            def invoke():
+            def invoke() -> None:
                 sess.run_with_iobinding(binding, opts)
 
         act1 = self._wrap(x[0], y[0], c, invoke, None if z is None else z[0])
-        act1._keep = (binding, values, x, y, c, z)  # the OrtValues share these buffers
-        return act1
+        return keep_alive(act1, binding, values, x, y, c, z)  # the OrtValues share these buffers
 
 
 class LiteRTBackend(_PerThread):
@@ -212,7 +267,7 @@ class LiteRTBackend(_PerThread):
 
     name = "litert"
 
-    def __init__(self, model: bytes, threads: int = 1, source: str = "<bytes>"):
+    def __init__(self, model: bytes, threads: int = 1, source: str = "<bytes>") -> None:
         if len(model) < 8 or model[4:8] != b"TFL3":
             raise BackendError(f"{source} is not a TFLite flatbuffer (no TFL3 identifier)")
         try:
@@ -232,16 +287,16 @@ class LiteRTBackend(_PerThread):
         if len(actions) != 1:
             raise BackendError(f"{source} has {len(outs)} outputs and no single (B, act_dim) action output")
         self._action_pos = outs.index(actions[0])
-        self._check_pos = outs.index(checks[0]) if len(checks) == 1 and len(outs) == 2 else None
+        self._check_pos: int | None = outs.index(checks[0]) if len(checks) == 1 and len(outs) == 2 else None
         ins = probe.get_input_details()
         noise = [k for k, d in enumerate(ins) if NOISE_NAME in d["name"]] if len(ins) > 1 else []
-        self._noise_pos = noise[0] if noise else None
+        self._noise_pos: int | None = noise[0] if noise else None
         self._obs_pos = next(k for k in range(len(ins)) if k != self._noise_pos)
         self.noise_shape = tuple(int(d) for d in ins[self._noise_pos]["shape"][1:]) if noise else ()
-        self.metadata = None
+        self.metadata: dict[str, Any] | None = None
         self._init_threads()
 
-    def _new(self):
+    def _new(self) -> Interpreter:
         interp = self._Interpreter(model_content=self._model, num_threads=self._threads)
         interp.allocate_tensors()
         return interp
@@ -311,7 +366,7 @@ class LiteRTBackend(_PerThread):
         interp.invoke()
         return interp.get_tensor(o)
 
-    def _make_act1(self):
+    def _make_act1(self) -> Act1:
         interp = self._new()
         ins = interp.get_input_details()
         i = ins[self._obs_pos]
@@ -332,14 +387,12 @@ class LiteRTBackend(_PerThread):
         x0 = interp.tensor(i["index"])()[0]
         y0 = interp.tensor(outs[self._action_pos]["index"])()[0]
         c0 = interp.tensor(outs[self._check_pos]["index"])() if self._check_pos is not None else None
-        act1 = self._wrap(x0, y0, c0, raw.Invoke)
-        act1._keep = interp
-        return act1
+        return keep_alive(self._wrap(x0, y0, c0, raw.Invoke), interp)
 
-    def _public_act1(self, interp, i: int, o: int, n: int | None = None):
+    def _public_act1(self, interp: Interpreter, i: int, o: int, n: int | None = None) -> Act1:
         allow, isfinite = self.allow_nonfinite, math.isfinite
 
-        def act1(obs, *noise):
+        def act1(obs: np.ndarray, *noise: np.ndarray) -> np.ndarray | None:
             if not allow and not isfinite(obs.dot(obs)) and not np.isfinite(obs).all():
                 return None
             interp.set_tensor(i, np.ascontiguousarray(obs)[None])
@@ -351,7 +404,7 @@ class LiteRTBackend(_PerThread):
         return act1
 
 
-def _read(path: Path) -> bytes:
+def _read(path: str | os.PathLike[str]) -> bytes:
     try:
         return Path(path).read_bytes()
     except FileNotFoundError as e:
@@ -360,4 +413,4 @@ def _read(path: Path) -> bytes:
         raise BackendError(f"{path} cannot be read ({e.strerror})") from e
 
 
-BACKENDS = {"onnxruntime": OnnxBackend, "litert": LiteRTBackend}
+BACKENDS: dict[str, type[OnnxBackend] | type[LiteRTBackend]] = {"onnxruntime": OnnxBackend, "litert": LiteRTBackend}

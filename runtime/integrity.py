@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+from collections.abc import Iterator
 
 ONNX_DIGEST_KEY = "lac_sha256"
 _METADATA_PROPS = 14  # ModelProto.metadata_props
@@ -27,7 +29,7 @@ def sha256_bytes(data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def sha256_file(path, chunk: int = 1 << 20) -> str:
+def sha256_file(path: str | os.PathLike[str], chunk: int = 1 << 20) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(chunk), b""):
@@ -67,7 +69,7 @@ def _len_field(number: int, payload: bytes) -> bytes:
     return _encode_varint((number << 3) | _LEN) + _encode_varint(len(payload)) + payload
 
 
-def _top_level_fields(buf: bytes):
+def _top_level_fields(buf: bytes) -> Iterator[tuple[int, int, int, int, int]]:
     """Yield ``(field_number, wire_type, start, payload_start, end)`` for each top-level field."""
     i = 0
     while i < len(buf):

@@ -11,8 +11,11 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import numpy as np
+
+from runtime.backends import keep_alive
 
 
 @dataclass(frozen=True)
@@ -91,17 +94,16 @@ def tflite_runner(model: bytes, inputs: Sequence[np.ndarray], threads: int = 1) 
     idx = [d["index"] for d in interp.get_input_details()]
     out = interp.get_output_details()[0]["index"]
 
-    def call():
+    def call() -> np.ndarray:
         for i, x in zip(idx, inputs):
             interp.set_tensor(i, x)
         interp.invoke()
         return interp.get_tensor(out)
 
-    call._keepalive = model  # the interpreter reads from this buffer
-    return call
+    return keep_alive(call, model)  # the interpreter reads from this buffer
 
 
-def native_runner(path, inputs: Sequence[np.ndarray]) -> Callable[[], object]:
+def native_runner(path: str | os.PathLike[str], inputs: Sequence[np.ndarray]) -> Callable[[], object]:
     """The C actor's own function (``lac_act``, or ``lac_act_batch`` for a batch) on bound buffers, through ctypes.
 
     ``path``: a ``.c`` actor (compiled into the native cache on first use) or a built library with its record.
@@ -112,17 +114,17 @@ def native_runner(path, inputs: Sequence[np.ndarray]) -> Callable[[], object]:
     x = np.ascontiguousarray(inputs[0], np.float32)
     y = np.empty((x.shape[0], backend.act_dim), np.float32)
     px, py = x.ctypes.data, y.ctypes.data
+    call: Callable[[], object]
     if x.shape[0] == 1:
         act = backend._act
         call = lambda: act(px, py)  # noqa: E731
     else:
         batch, n = backend._batch, x.shape[0]
         call = lambda: batch(px, py, n)  # noqa: E731
-    call._keep = (backend, x, y)
-    return call
+    return keep_alive(call, backend, x, y)  # C writes at the addresses px, py
 
 
-def machine_info() -> dict:
+def machine_info() -> dict[str, Any]:
     cpu = platform.processor() or ""
     try:
         with open("/proc/cpuinfo") as f:

@@ -21,10 +21,11 @@ import subprocess
 import tempfile
 import threading
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from runtime.backends import BackendError, _PerThread, _read, sidecar_path
+from runtime.backends import Act1, BackendError, _PerThread, _read, sidecar_path
 from runtime.integrity import IntegrityError, c_digest_state, json_digest_ok, seal_json, sha256_bytes
 
 NATIVE_FORMAT = "lac-native"
@@ -59,7 +60,7 @@ def native_flags(cc: str) -> list[str]:
     """This machine's SIMD, where the compiler takes the flags: ``-march=native`` (x86-64 and aarch64 gcc/clang)
     and, on x86-64, 512-bit vectors where the CPU has them (LAC-S: 3.0 against 3.5 us per action here, int8
     weights 4.2 against 7.0; benchmarks/native_latency.py)."""
-    flags = []
+    flags: list[str] = []
     with tempfile.TemporaryDirectory(prefix="lac-cc-") as d:
         probe = Path(d) / "p.c"
         probe.write_text("int lac_probe(void) { return 0; }\n")
@@ -102,7 +103,12 @@ def verify_pair(c_path: Path, source: bytes) -> tuple[bytes, str]:
     return header, state
 
 
-def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
+def build(
+    c_path: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    cc: str | None = None,
+    native: bool = True,
+) -> Path:
     """Compile a verified C actor into a shared library with its JSON record (``<lib>.json``); return the path.
 
     ``out`` defaults to the cache entry for the source, compiler and flags (reused if present and intact).
@@ -165,7 +171,7 @@ def build(c_path, out=None, cc: str | None = None, native: bool = True) -> Path:
     return target
 
 
-def _check_library(path: Path) -> dict:
+def _check_library(path: Path) -> dict[str, Any]:
     side = sidecar_path(path)
     if not side.exists():
         raise BackendError(
@@ -193,8 +199,9 @@ class NativeBackend(_PerThread):
     """A compiled C actor behind the backend interface (``run`` for batches, ``act1`` for one observation)."""
 
     name = "native"
+    library: Path  # the shared library served; set by from_path
 
-    def __init__(self, lib_path: Path, source: str = "<native>"):
+    def __init__(self, lib_path: str | os.PathLike[str], source: str = "<native>") -> None:
         try:
             lib = ctypes.CDLL(str(lib_path))
         except OSError as e:
@@ -211,7 +218,7 @@ class NativeBackend(_PerThread):
         self._batch.restype = ctypes.c_long
         describe.restype = ctypes.c_char_p
         try:
-            self.metadata = json.loads(describe().decode())
+            self.metadata: dict[str, Any] = json.loads(describe().decode())
         except (ValueError, UnicodeDecodeError) as e:
             raise BackendError(f"{source} carries an unreadable description ({e})") from None
         c = self.metadata.get("c", {})
@@ -236,7 +243,7 @@ class NativeBackend(_PerThread):
         self._init_threads()
 
     @classmethod
-    def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> NativeBackend:
+    def from_path(cls, path: str | os.PathLike[str], threads: int = 1, verify: bool = True) -> NativeBackend:
         """A ``.c`` actor (compiled into the cache on first use) or a built ``.so`` with its ``.json`` record."""
         path = Path(path)
         if path.suffix == ".c":
@@ -266,20 +273,19 @@ class NativeBackend(_PerThread):
         self._batch(x.ctypes.data, y.ctypes.data, x.shape[0])
         return y
 
-    def _make_act1(self):
+    def _make_act1(self) -> Act1:
         x = np.zeros(self.obs_dim, np.float32)
         y = np.zeros(self.act_dim, np.float32)
         call, px, py = self._act, x.ctypes.data, y.ctypes.data
         copyto = np.copyto
         allow = self.allow_nonfinite
 
-        def act1(obs):
+        def act1(obs: np.ndarray) -> np.ndarray | None:  # its closure holds x and y, whose addresses C writes
             copyto(x, obs)  # a float64 observation is converted here, into the bound row
             if call(px, py) and not allow:  # the C function refused a NaN or inf entry
                 return None
             return y.copy()
 
-        act1._keep = (x, y)
         return act1
 
 

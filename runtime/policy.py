@@ -3,18 +3,27 @@
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
-from runtime.backends import BACKENDS, BackendError
+from runtime.backends import BACKENDS, BackendError, Engine, LiteRTBackend, OnnxBackend
 from runtime.native import NativeBackend
+
+if TYPE_CHECKING:
+    from gymnasium.spaces import Box
 
 SUPPORTED_FORMAT_VERSIONS = (1, 2)  # 1: before digests (read with a warning)
 _F32 = np.dtype(np.float32)
 _F64 = np.dtype(np.float64)
-ENGINES = {**BACKENDS, "native": NativeBackend}
+ENGINES: dict[str, type[OnnxBackend] | type[LiteRTBackend] | type[NativeBackend]] = {
+    **BACKENDS,
+    "native": NativeBackend,
+}
 SUFFIX = {".onnx": "onnxruntime", ".tflite": "litert", ".c": "native", ".so": "native"}
 
 
@@ -22,7 +31,7 @@ class LoadError(ValueError):
     """An artifact that cannot be served: missing, truncated, corrupted, foreign, or of an unknown version."""
 
 
-def _box(space: dict):
+def _box(space: dict) -> Box:
     from gymnasium.spaces import Box
 
     shape = tuple(int(s) for s in space["shape"])
@@ -50,8 +59,13 @@ class Policy:
     """
 
     def __init__(
-        self, backend, metadata: dict, allow_nonfinite: bool = False, source: str = "<policy>", seed: int | None = None
-    ):
+        self,
+        backend: Engine,
+        metadata: dict,
+        allow_nonfinite: bool = False,
+        source: str = "<policy>",
+        seed: int | None = None,
+    ) -> None:
         self._backend = backend
         self._run = backend.run
         self.metadata = dict(metadata)
@@ -80,7 +94,7 @@ class Policy:
     def backend(self) -> str:
         return self._backend.name
 
-    def _convert(self, obs) -> np.ndarray:
+    def _convert(self, obs: npt.ArrayLike) -> np.ndarray:
         if isinstance(obs, np.ma.MaskedArray):
             raise TypeError(
                 "observation is a masked array; fill or drop the masked entries first "
@@ -102,7 +116,7 @@ class Policy:
                 )
         return x.astype(np.float32)
 
-    def _prepare(self, obs) -> tuple[np.ndarray, bool]:
+    def _prepare(self, obs: npt.ArrayLike) -> tuple[np.ndarray, bool]:
         # The hot path (a float32 array of the right shape) costs a few hundred nanoseconds.
         x = obs if (type(obs) is np.ndarray and obs.dtype == np.float32) else self._convert(obs)
         shape = x.shape
@@ -130,7 +144,7 @@ class Policy:
             )
         return (x[None] if single else x), single
 
-    def act(self, obs) -> np.ndarray:
+    def act(self, obs: npt.ArrayLike) -> np.ndarray:
         """Action(s) for one observation ``(obs_dim,)`` -> ``(act_dim,)``, or a batch -> ``(B, act_dim)``."""
         if self._noise_shape:
             return self._act_noise(obs)
@@ -150,7 +164,7 @@ class Policy:
             return a if a is not None else self._run(x)[0]
         return self._run(x)
 
-    def _act_noise(self, obs) -> np.ndarray:
+    def _act_noise(self, obs: npt.ArrayLike) -> np.ndarray:
         x, single = self._prepare(obs)
         z = self._rng.standard_normal((x.shape[0], *self._noise_shape), dtype=np.float32)
         if single:
@@ -160,7 +174,9 @@ class Policy:
 
     __call__ = act
 
-    def predict(self, observation, state=None, episode_start=None, deterministic: bool = True):
+    def predict(
+        self, observation: npt.ArrayLike, state: object = None, episode_start: object = None, deterministic: bool = True
+    ) -> tuple[np.ndarray, None]:
         """The ``(action, state)`` convention of tools such as Stable-Baselines3; state is always None."""
         return self.act(observation), None
 
@@ -206,7 +222,7 @@ def _resolve(path: Path) -> Path:
     return path
 
 
-def _check_integrity(engine, meta: dict, source: str, verify: bool) -> str:
+def _check_integrity(engine: Engine, meta: dict, source: str, verify: bool) -> str:
     """The artifact's digest state; an artifact of format 2+ without its digest is refused."""
     if not verify:
         warnings.warn(
@@ -233,7 +249,7 @@ def _check_integrity(engine, meta: dict, source: str, verify: bool) -> str:
 
 
 def load(
-    path,
+    path: str | os.PathLike[str],
     backend: str = "auto",
     threads: int = 1,
     allow_nonfinite: bool = False,
