@@ -262,3 +262,18 @@ def test_cli_resume_takes_bookkeeping_options_and_refuses_learning_ones(tmp_path
     cfg = json.loads((run_dir / "config.json").read_text())
     assert (cfg["steps"], cfg["checkpoint_every"], cfg["keep_checkpoints"]) == (40, 5, 10)
     assert len(checkpoint.list_checkpoints(run_dir / "checkpoints")) >= 5  # 25, 30, 35, 40 besides the old
+
+
+@pytest.mark.parametrize(
+    "given, match",
+    [
+        (dict(v_min=-100.0), "give both v_min and v_max, or neither"),  # was a TypeError (float < None), found by mypy
+        (dict(v_max=0.0), "give both v_min and v_max, or neither"),
+        (dict(v_min=0.0, v_max=-1.0), "v_min must be < v_max"),
+    ],
+)
+def test_a_half_given_value_support_is_a_config_error(given, match):
+    from lac.config import ConfigError, make_config
+
+    with pytest.raises(ConfigError, match=match):
+        make_config("tiny", **given)
