@@ -195,3 +195,20 @@ def test_plot_from_run_directories_skips_unexported_runs_and_rereads_scores(expo
     assert len(warnings) == 1 and "artifact is from step 30" in warnings[0] and "step 60" in warnings[0]
     with pytest.raises(Exception, match="none of the run directories has a policy.onnx"):
         bench.plot_inputs([bare])
+
+
+def test_the_native_backend_times_c_artifacts_and_the_reference_graphs_that_convert(exported_runs, c_exports):
+    doc = run_latency(
+        [c_exports["float32"], exported_runs["lac-s"]["onnx"]],
+        baselines="FQL,ReBRAC",
+        backends=("native", "onnxruntime"),
+        protocol=Protocol(warmup=2, iters=20),
+        hidden=(32,),
+        progress=False,
+    )
+    native = {r["method"]: r for r in doc["results"] if r["backend"] == "native"}
+    # the C artifact, and the deterministic reference graphs; FQL's graph takes noise and does not convert
+    assert set(native) == {"LAC (tiny)", "ReBRAC", "LAC-S", "LAC-L"}
+    assert native["LAC (tiny)"]["artifact"] == "c" and native["LAC (tiny)"]["mean_ms"] > 0
+    onnx = [r for r in doc["results"] if r["backend"] == "onnxruntime" and "artifact" in r]
+    assert [r["artifact"] for r in onnx] == ["onnx"]  # each artifact runs on the engine of its format only
