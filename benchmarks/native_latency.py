@@ -22,12 +22,12 @@ import os
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from runtime_overhead import interleaved  # the script beside this one
 
 C_LOOP = r"""
 #define _POSIX_C_SOURCE 199309L
@@ -95,23 +95,6 @@ def c_loop(c_path: Path, floats: int, rounds: int = 400) -> tuple[float, float, 
         )
         med, best, read = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.split()[:3]
     return float(med), float(best), float(read)
-
-
-def interleaved(calls, iters, block=50):
-    """Median per-call microseconds of each callable, over blocks of ``block`` calls taken in turn."""
-    clock = time.perf_counter_ns
-    for _ in range(500):
-        for c in calls:
-            c()
-    rounds = max(1, iters // block)
-    times = np.empty((rounds, len(calls)))
-    for i in range(rounds):
-        for j, c in enumerate(calls):
-            t0 = clock()
-            for _ in range(block):
-                c()
-            times[i, j] = (clock() - t0) / block / 1e3
-    return np.median(times, axis=0)
 
 
 def tiny_run(root: Path) -> Path:

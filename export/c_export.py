@@ -98,8 +98,8 @@ def export_c(
     Refused (nothing written) past ``tolerance`` (1e-5) against the reference for float32, or past
     ``max_success_drop`` of success against the float C actor over ``gate_episodes`` for int8.
     """
-    from export.artifact import ExportError
-    from runtime.native import find_compiler
+    from export.artifact import ExportError, ParityError, QuantizationGateError, _success_gate
+    from runtime.native import NativeBackend, build, find_compiler
 
     if quantize not in (None, "int8"):
         raise ExportError(f"unknown quantization {quantize!r}; choose int8 (or none for float32)")
@@ -127,117 +127,73 @@ def export_c(
     }
     desc.update(artifact="c", source_artifact="onnx", source_sha256=sha256_bytes(model))
     t0 = time.time()
-    with tempfile.TemporaryDirectory(prefix="lac-c-gate-") as work:
-        return _gate_and_write(
-            model,
-            desc,
-            reference,
-            obs,
-            how,
-            ref_name,
-            meta,
-            source,
-            c_path,
-            h_path,
-            quantize,
-            block,
-            tolerance,
-            max_success_drop,
-            gate_episodes,
-            gate_seed,
-            progress,
-            Path(work),
-            t0,
-        )
+    with tempfile.TemporaryDirectory(prefix="lac-c-gate-") as work_dir:
+        work = Path(work_dir)
 
+        builds: list[Path] = []
 
-def _gate_and_write(
-    model,
-    desc,
-    reference,
-    obs,
-    how,
-    ref_name,
-    meta,
-    source,
-    c_path,
-    h_path,
-    quantize,
-    block,
-    tolerance,
-    max_success_drop,
-    gate_episodes,
-    gate_seed,
-    progress,
-    work: Path,
-    t0: float,
-):
-    from export.artifact import ExportError, ParityError, QuantizationGateError, _success_gate
-    from runtime.native import NativeBackend, build
+        def compile_and_run(precision: str, figures: dict | None):
+            """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""
+            d = dict(desc, precision=precision, **(figures or {}))
+            src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block)
+            tmp = work / str(len(builds))
+            tmp.mkdir()
+            (tmp / c_path.name).write_text(src)
+            (tmp / h_path.name).write_text(hdr)
+            lib = build(tmp / c_path.name, out=tmp / "policy.so")
+            builds.append(lib)
+            return src, hdr, NativeBackend(lib, source=str(tmp / c_path.name))
 
-    builds: list[Path] = []
-
-    def compile_and_run(precision: str, figures: dict | None):
-        """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""
-        d = dict(desc, precision=precision, **(figures or {}))
-        src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block)
-        tmp = work / str(len(builds))
-        tmp.mkdir()
-        (tmp / c_path.name).write_text(src)
-        (tmp / h_path.name).write_text(hdr)
-        lib = build(tmp / c_path.name, out=tmp / "policy.so")
-        builds.append(lib)
-        return src, hdr, NativeBackend(lib, source=str(tmp / c_path.name))
-
-    _, _, float_c = compile_and_run("float32", None)
-    tol = C_TOLERANCE if tolerance is None else float(tolerance)
-    parity = measure(reference, float_c.run, obs)
-    parity.update(tolerance=tol, source=how, reference=ref_name)
-    if not parity["max_abs"] <= tol:
-        raise ParityError(
-            f"C export of {source} failed parity: max |C - {ref_name}| = {parity['max_abs']:.3g} > "
-            f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written"
-        )
-    quantization = None
-    if quantize:
-        _, _, int8_c = compile_and_run("int8", None)
-        error = measure(reference, int8_c.run, obs)
-        error.update(source=how, reference=ref_name)
-        gate = _success_gate(
-            float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop, progress
-        )
-        quantization = {
-            "scheme": "int8",
-            "recipe": "per-output-channel symmetric int8 weights (max|w|/127), float32 activations and accumulation",
-            "float_parity": parity,
-            "action_error": error,
-            "gate": gate,
-        }
-        if gate["success_drop"] > max_success_drop:
-            raise QuantizationGateError(
-                f"int8 C export of {source} refused: success {100 * gate['int8_success']:.1f}% against "
-                f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes, a drop of "
-                f"{100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} allowed (max action error "
-                f"{error['max_abs']:.3g}); no file was written"
+        _, _, float_c = compile_and_run("float32", None)
+        tol = C_TOLERANCE if tolerance is None else float(tolerance)
+        parity = measure(reference, float_c.run, obs)
+        parity.update(tolerance=tol, source=how, reference=ref_name)
+        if not parity["max_abs"] <= tol:
+            raise ParityError(
+                f"C export of {source} failed parity: max |C - {ref_name}| = {parity['max_abs']:.3g} > "
+                f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written"
             )
-        parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
-    figures = {"parity": parity} if quantization is None else {"parity": parity, "quantization": quantization}
-    src, hdr, final = compile_and_run(quantize or "float32", figures)
-    # The final source differs from the gated one only in its description string: check it computes the same.
-    check = np.abs(final.run(obs[:64]) - (int8_c if quantize else float_c).run(obs[:64])).max()
-    if check != 0.0:
-        raise ExportError(f"the C actor with its description computes differently ({check:.3g}); not written")
-    c_path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(h_path, hdr)
-    atomic_write_text(c_path, src)
-    meta_out = dict(final.metadata)
-    meta_out["c_files"] = {
-        "source": str(c_path),
-        "header": str(h_path),
-        "source_bytes": len(src.encode()),
-        "seconds": round(time.time() - t0, 2),
-    }
-    return c_path, meta_out
+        quantization = None
+        if quantize:
+            _, _, int8_c = compile_and_run("int8", None)
+            error = measure(reference, int8_c.run, obs)
+            error.update(source=how, reference=ref_name)
+            gate = _success_gate(
+                float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop, progress
+            )
+            quantization = {
+                "scheme": "int8",
+                "recipe": "per-output-channel symmetric int8 weights (max|w|/127), float32 activations and "
+                "accumulation",
+                "float_parity": parity,
+                "action_error": error,
+                "gate": gate,
+            }
+            if gate["success_drop"] > max_success_drop:
+                raise QuantizationGateError(
+                    f"int8 C export of {source} refused: success {100 * gate['int8_success']:.1f}% against "
+                    f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes, a drop of "
+                    f"{100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} allowed (max action error "
+                    f"{error['max_abs']:.3g}); no file was written"
+                )
+            parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
+        figures = {"parity": parity} if quantization is None else {"parity": parity, "quantization": quantization}
+        src, hdr, final = compile_and_run(quantize or "float32", figures)
+        # The final source differs from the gated one only in its description string: check it computes the same.
+        check = np.abs(final.run(obs[:64]) - (int8_c if quantize else float_c).run(obs[:64])).max()
+        if check != 0.0:
+            raise ExportError(f"the C actor with its description computes differently ({check:.3g}); not written")
+        c_path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(h_path, hdr)
+        atomic_write_text(c_path, src)
+        meta_out = dict(final.metadata)
+        meta_out["c_files"] = {
+            "source": str(c_path),
+            "header": str(h_path),
+            "source_bytes": len(src.encode()),
+            "seconds": round(time.time() - t0, 2),
+        }
+        return c_path, meta_out
 
 
 __all__ = ["C_TOLERANCE", "c_paths", "default_c_path", "export_c"]
