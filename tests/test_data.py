@@ -181,12 +181,18 @@ def test_truncated_npz_is_a_clear_error(tmp_path, tiny_data_dir):
 
 def test_corrupt_npz_is_a_clear_error(tmp_path, tiny_data_dir):
     train, _ = _copy_dataset(tiny_data_dir, tmp_path)
-    data = bytearray(train.read_bytes())
-    for i in range(200, len(data) - 200, 97):  # flip bytes inside the compressed streams
-        data[i] ^= 0xFF
-    train.write_bytes(bytes(data))
-    with pytest.raises(DatasetError, match="corrupt or truncated"):
-        check_file(train)
+    clean = train.read_bytes()
+    # Flip bytes inside the compressed streams in many patterns: depending on where they land, zipfile raises
+    # BadZipFile (a CRC), or zlib raises zlib.error mid-stream ("invalid distance too far back"), which once
+    # escaped as itself. Each must be the one clear error.
+    for stride in (97, 61, 131, 211, 307, 401, 503, 641):
+        for start in (200, 233, 1000):
+            data = bytearray(clean)
+            for i in range(start, len(data) - 200, stride):
+                data[i] ^= 0xFF
+            train.write_bytes(bytes(data))
+            with pytest.raises(DatasetError, match="corrupt or truncated"):
+                check_file(train)
 
 
 def test_pickled_npz_is_refused(tmp_path, tiny_data_dir):

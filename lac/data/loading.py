@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ def check_file(path: Path) -> dict[str, tuple]:
             shapes = {}
             for k in f.files:
                 shapes[k] = f[k].shape  # forces a read: catches truncation and CRC errors
-    except (zipfile.BadZipFile, EOFError, ValueError, OSError, KeyError, zipfile.LargeZipFile) as e:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError, zipfile.LargeZipFile) as e:
         raise DatasetError(
             f"{path} is corrupt or truncated ({type(e).__name__}: {e}). Delete it and regenerate it "
             f"(lac data generate ...) or copy it again."
