@@ -193,6 +193,21 @@ def test_corrupt_npz_is_a_clear_error(tmp_path, tiny_data_dir):
             train.write_bytes(bytes(data))
             with pytest.raises(DatasetError, match="corrupt or truncated"):
                 check_file(train)
+    # and random damage anywhere, headers included (zipfile's NotImplementedError for a garbled version or
+    # compression method, numpy's header parser), or a cut: never anything but the one clear error
+    rng = np.random.default_rng(7)
+    for trial in range(600):
+        data = bytearray(clean)
+        if trial % 2:
+            for i in rng.integers(0, len(data), rng.integers(1, 20)):
+                data[i] ^= int(rng.integers(1, 256))
+        else:
+            data = data[: int(rng.integers(0, len(data)))]
+        train.write_bytes(bytes(data))
+        try:
+            check_file(train)  # a flip in padding or an unread field can leave the file readable
+        except DatasetError as e:
+            assert "corrupt or truncated" in str(e) or "is not an OGBench dataset" in str(e) or "disagree" in str(e)
 
 
 def test_pickled_npz_is_refused(tmp_path, tiny_data_dir):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import tokenize
 import zipfile
 import zlib
 from pathlib import Path
@@ -30,7 +31,22 @@ def check_file(path: Path) -> dict[str, tuple]:
             shapes = {}
             for k in f.files:
                 shapes[k] = f[k].shape  # forces a read: catches truncation and CRC errors
-    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, KeyError, zipfile.LargeZipFile) as e:
+    # what a damaged zip or .npy header can raise: zipfile (BadZipFile; NotImplementedError for a garbled version,
+    # compression method or flag; RuntimeError for a flag that reads "encrypted"), zlib mid-stream, numpy's
+    # header parser (ValueError, SyntaxError, tokenize.TokenError), a short read (EOFError, OSError)
+    except (
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        zlib.error,
+        NotImplementedError,
+        RuntimeError,
+        EOFError,
+        ValueError,
+        SyntaxError,
+        tokenize.TokenError,
+        OSError,
+        KeyError,
+    ) as e:
         raise DatasetError(
             f"{path} is corrupt or truncated ({type(e).__name__}: {e}). Delete it and regenerate it "
             f"(lac data generate ...) or copy it again."

@@ -1,0 +1,163 @@
+"""Where a ``lac-s`` update's time goes: the step's parts, and the per-op cost of its pieces, in one process.
+
+    python benchmarks/update_profile.py [--preset lac-s] [--reps 20]
+
+Two views, both jitted on this machine's CPU at the update's shapes (batch 256, puzzle-3x3):
+
+1. **The step's parts** (each its own jitted function, the median of ``--reps`` calls): the n-step
+   target (target actor and target critic forward on s_{t+n}), the critic's loss with its gradient,
+   the actor's loss with its gradient (actor forward, critic forward, critic backward to the action,
+   actor backward), the two Adam updates with the Polyak averages, and the whole update as it trains.
+2. **Per-op costs** of the pieces the critic is made of, each timed alone at its shape and multiplied
+   by how often one update runs it: the 256x256 dense layers (forward; backward as two matmuls of the
+   same size), LayerNorm and ReLU forward and backward, the two-hot projection and the log-softmax
+   cross-entropy over 51 atoms. Their sum against the measured step says what the rest (fusion,
+   memory traffic, the optimiser) costs.
+"""
+
+import argparse
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from lac import losses
+from lac.agent import LAC
+from lac.config import make_config
+
+OBS, ACT, B = 55, 5, 256
+
+
+def median_ms(fn, *args, reps: int = 20) -> float:
+    out = fn(*args)
+    jax.block_until_ready(out)
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def batch(rng):
+    return {
+        "observations": jnp.asarray(rng.normal(size=(B, OBS)), jnp.float32),
+        "actions": jnp.asarray(rng.uniform(-1, 1, (B, ACT)), jnp.float32),
+        "returns": -jnp.asarray(rng.uniform(0, 30, B), jnp.float32),
+        "next_observations": jnp.asarray(rng.normal(size=(B, OBS)), jnp.float32),
+        "discounts": jnp.full(B, 0.98, jnp.float32),
+    }
+
+
+def parts(agent: LAC, state, b, key, reps: int) -> dict[str, float]:
+    cs, fam = agent.critic_side, agent.family
+    obs, actions = b["observations"], b["actions"]
+    y = jax.jit(lambda s, bb: agent.target(s, bb, s.value_params, key))(state, b)
+
+    target = jax.jit(lambda s, bb: agent.target(s, bb, s.value_params, key))
+    critic = jax.jit(jax.value_and_grad(cs.loss, has_aux=True))
+
+    def actor_step(s):
+        q = lambda o, a: agent.q_value(s.critic_params, o, a)  # noqa: E731
+        return jax.value_and_grad(fam.loss, has_aux=True)(s.actor_params, s.actor_target, b, key, q, None, s.step)
+
+    actor = jax.jit(actor_step)
+    opt = agent.optimizer()
+    (_, _), c_grads = critic(state.critic_params, obs, actions, y)
+    (_, _), a_grads = actor(state)
+
+    def optimise(s, cg, ag):
+        cu, co = opt.update(cg, s.critic_opt, s.critic_params)
+        cp = optax.apply_updates(s.critic_params, cu)
+        au, ao = opt.update(ag, s.actor_opt, s.actor_params)
+        ap = optax.apply_updates(s.actor_params, au)
+        return (
+            cp,
+            co,
+            ap,
+            ao,
+            losses.polyak(s.critic_target, cp, agent.cfg.tau),
+            losses.polyak(s.actor_target, ap, agent.cfg.tau),
+        )
+
+    update = jax.jit(agent.update)
+    return {
+        "n-step target (target actor + target critic forward)": median_ms(target, state, b, reps=reps),
+        "critic loss + gradient": median_ms(critic, state.critic_params, obs, actions, y, reps=reps),
+        "actor loss + gradient (through the critic)": median_ms(actor, state, reps=reps),
+        "Adam x2 + Polyak x2": median_ms(jax.jit(optimise), state, c_grads, a_grads, reps=reps),
+        "whole update (as trained)": median_ms(update, state, b, reps=reps),
+    }
+
+
+def per_op(cfg, reps: int) -> list[tuple[str, int, float]]:
+    """(piece, times per update, ms each)."""
+    k = jax.random.PRNGKey(0)
+    w = cfg.critic_width
+    x = jax.random.normal(k, (B, w), jnp.float32)
+    wm = jax.random.normal(k, (w, w), jnp.float32) / 16
+    g = jax.random.normal(jax.random.PRNGKey(1), (B, w), jnp.float32)
+    ln_scale, ln_bias = jnp.ones(w), jnp.zeros(w)
+
+    def ln(h):
+        m = h.mean(-1, keepdims=True)
+        v = ((h - m) ** 2).mean(-1, keepdims=True)
+        return (h - m) * jax.lax.rsqrt(v + 1e-6) * ln_scale + ln_bias
+
+    def block(h):
+        return jax.nn.relu(ln(h))
+
+    dense_f = jax.jit(lambda a: a @ wm)
+    dense_b = jax.jit(lambda gg, a: (gg @ wm.T, a.T @ gg))  # input and weight gradients
+    ln_relu_f = jax.jit(block)
+    ln_relu_b = jax.jit(lambda h, gg: jax.vjp(block, h)[1](gg)[0])
+    support = jnp.linspace(-1800.0, 0.0, cfg.num_atoms)
+    yv = -jnp.abs(jax.random.normal(k, (B,))) * 500
+    logits = jax.random.normal(k, (B, cfg.num_atoms))
+    two_hot = jax.jit(lambda t: losses.two_hot(t, support))
+    ce = jax.jit(jax.value_and_grad(lambda lg: -(jax.nn.log_softmax(lg) * two_hot(yv)).sum(-1).mean()))
+    layers = cfg.critic_blocks * cfg.critic_sublayers  # the residual blocks' sub-layers (the 256x256 ones)
+    # critic passes per update: target forward; loss forward + backward; actor: forward + backward to the input
+    fwd, bwd_full, bwd_input = 3, 1, 1
+    return [
+        ("dense 256x256 forward", layers * fwd, median_ms(dense_f, x, reps=reps)),
+        ("dense 256x256 backward (input + weight grads)", layers * bwd_full, median_ms(dense_b, g, x, reps=reps)),
+        (
+            "dense 256x256 backward (input grad only)",
+            layers * bwd_input,
+            median_ms(jax.jit(lambda gg: gg @ wm.T), g, reps=reps),
+        ),
+        ("LayerNorm + ReLU forward", (layers + 1) * fwd, median_ms(ln_relu_f, x, reps=reps)),
+        ("LayerNorm + ReLU backward", (layers + 1) * (bwd_full + bwd_input), median_ms(ln_relu_b, x, g, reps=reps)),
+        ("two-hot projection of the targets", 1, median_ms(two_hot, yv, reps=reps)),
+        ("log-softmax cross-entropy + gradient", 1, median_ms(ce, logits, reps=reps)),
+    ]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="lac-s")
+    ap.add_argument("--reps", type=int, default=20)
+    args = ap.parse_args()
+    cfg = make_config(args.preset, env="puzzle-3x3-play-singletask-task1-v0")
+    agent = LAC(cfg, OBS, ACT, -1800.0, 0.0)
+    state = agent.init(0)
+    b = batch(np.random.default_rng(0))
+    print(f"jax {jax.__version__} on {jax.devices()[0]}; {args.preset}, batch {B}, obs {OBS}, act {ACT}")
+    p = parts(agent, state, b, jax.random.PRNGKey(3), args.reps)
+    whole = p["whole update (as trained)"]
+    print("\n| part of the update | ms | share of the whole |\n| --- | --- | --- |")
+    for name, ms in p.items():
+        print(f"| {name} | {ms:.1f} | {ms / whole:.2f} |")
+    rows = per_op(cfg, args.reps)
+    total = sum(n * ms for _, n, ms in rows)
+    print("\n| piece | per update | ms each | ms per update | share of the whole |\n| --- | --- | --- | --- | --- |")
+    for name, n, ms in rows:
+        print(f"| {name} | {n} | {ms:.3f} | {n * ms:.1f} | {n * ms / whole:.2f} |")
+    print(f"| **sum of the pieces** | | | {total:.1f} | {total / whole:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
