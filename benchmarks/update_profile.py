@@ -8,10 +8,11 @@ Two views, both jitted on this machine's CPU at the update's shapes (batch 256, 
    target (target actor and target critic forward on s_{t+n}), the critic's loss with its gradient,
    the actor's loss with its gradient (actor forward, critic forward, critic backward to the action,
    actor backward), the two Adam updates with the Polyak averages, and the whole update as it trains.
-2. **Per-op costs** of the pieces the critic is made of, each timed alone at its shape and multiplied
-   by how often one update runs it: the 256x256 dense layers (forward; backward as two matmuls of the
-   same size), LayerNorm and ReLU forward and backward, the two-hot projection and the log-softmax
-   cross-entropy over 51 atoms. Their sum against the measured step says what the rest (fusion,
+2. **Per-op costs** of the pieces the critic is made of, each timed alone at its shape (applied 50 times
+   in one jitted loop, so no dispatch is counted) and multiplied by how often one update runs it: the
+   256x256 dense layers (forward; backward as two matmuls of the same size), LayerNorm and ReLU forward
+   and backward, the two-hot projection and the log-softmax cross-entropy over 51 atoms.
+   Their sum against the measured step says what the rest (fusion,
    memory traffic, the optimiser) costs.
 """
 
@@ -92,47 +93,53 @@ def parts(agent: LAC, state, b, key, reps: int) -> dict[str, float]:
     }
 
 
+def chained_ms(step, init, n: int = 50, reps: int = 5) -> float:
+    """ms per application of ``step``, applied ``n`` times in one jitted loop (no per-call dispatch in it)."""
+    loop = jax.jit(lambda c: jax.lax.fori_loop(0, n, lambda i, c: step(c), c))
+    return median_ms(loop, init, reps=reps) / n
+
+
 def per_op(cfg, reps: int) -> list[tuple[str, int, float]]:
-    """(piece, times per update, ms each)."""
-    k = jax.random.PRNGKey(0)
+    """(piece, times per update, ms each); each piece chained in a loop so its cost is the op's alone."""
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(0), 3)
     w = cfg.critic_width
-    x = jax.random.normal(k, (B, w), jnp.float32)
-    wm = jax.random.normal(k, (w, w), jnp.float32) / 16
-    g = jax.random.normal(jax.random.PRNGKey(1), (B, w), jnp.float32)
+    x = jax.random.normal(k1, (B, w), jnp.float32)
+    wm = jax.random.normal(k2, (w, w), jnp.float32) / np.sqrt(w)  # keeps the activations' scale along the chain
+    g = jax.random.normal(k3, (B, w), jnp.float32)
     ln_scale, ln_bias = jnp.ones(w), jnp.zeros(w)
 
-    def ln(h):
+    def block(h):  # a residual sub-layer's LayerNorm and ReLU (the Dense is timed on its own)
         m = h.mean(-1, keepdims=True)
         v = ((h - m) ** 2).mean(-1, keepdims=True)
-        return (h - m) * jax.lax.rsqrt(v + 1e-6) * ln_scale + ln_bias
+        return jax.nn.relu((h - m) * jax.lax.rsqrt(v + 1e-6) * ln_scale + ln_bias)
 
-    def block(h):
-        return jax.nn.relu(ln(h))
-
-    dense_f = jax.jit(lambda a: a @ wm)
-    dense_b = jax.jit(lambda gg, a: (gg @ wm.T, a.T @ gg))  # input and weight gradients
-    ln_relu_f = jax.jit(block)
-    ln_relu_b = jax.jit(lambda h, gg: jax.vjp(block, h)[1](gg)[0])
+    _, block_vjp = jax.vjp(block, x)
     support = jnp.linspace(-1800.0, 0.0, cfg.num_atoms)
-    yv = -jnp.abs(jax.random.normal(k, (B,))) * 500
-    logits = jax.random.normal(k, (B, cfg.num_atoms))
-    two_hot = jax.jit(lambda t: losses.two_hot(t, support))
-    ce = jax.jit(jax.value_and_grad(lambda lg: -(jax.nn.log_softmax(lg) * two_hot(yv)).sum(-1).mean()))
-    layers = cfg.critic_blocks * cfg.critic_sublayers  # the residual blocks' sub-layers (the 256x256 ones)
-    # critic passes per update: target forward; loss forward + backward; actor: forward + backward to the input
+    yv = -jnp.abs(jax.random.normal(k1, (B,))) * 500
+    logits = jax.random.normal(k2, (B, cfg.num_atoms))
+
+    def ce_grad(lg):
+        return jax.grad(lambda z: -(jax.nn.log_softmax(z) * losses.two_hot(yv, support)).sum(-1).mean())(lg)
+
+    layers = cfg.critic_blocks * cfg.critic_sublayers  # the residual blocks' 256x256 sub-layers
+    # critic passes per update: the target's forward; the loss's forward and backward (input and weight grads);
+    # the actor loss's forward and backward to the action (input grads only)
     fwd, bwd_full, bwd_input = 3, 1, 1
     return [
-        ("dense 256x256 forward", layers * fwd, median_ms(dense_f, x, reps=reps)),
-        ("dense 256x256 backward (input + weight grads)", layers * bwd_full, median_ms(dense_b, g, x, reps=reps)),
+        ("dense 256x256 forward", layers * fwd, chained_ms(lambda c: c @ wm, x, reps=reps)),
         (
-            "dense 256x256 backward (input grad only)",
-            layers * bwd_input,
-            median_ms(jax.jit(lambda gg: gg @ wm.T), g, reps=reps),
+            "dense 256x256 backward, input + weight grads",
+            layers * bwd_full,
+            chained_ms(lambda c: (c[0] @ wm.T, c[1] + x.T @ c[0]), (g, jnp.zeros((w, w))), reps=reps),
         ),
-        ("LayerNorm + ReLU forward", (layers + 1) * fwd, median_ms(ln_relu_f, x, reps=reps)),
-        ("LayerNorm + ReLU backward", (layers + 1) * (bwd_full + bwd_input), median_ms(ln_relu_b, x, g, reps=reps)),
-        ("two-hot projection of the targets", 1, median_ms(two_hot, yv, reps=reps)),
-        ("log-softmax cross-entropy + gradient", 1, median_ms(ce, logits, reps=reps)),
+        ("dense 256x256 backward, input grad only", layers * bwd_input, chained_ms(lambda c: c @ wm.T, g, reps=reps)),
+        ("LayerNorm + ReLU forward", (layers + 1) * fwd, chained_ms(block, x, reps=reps)),
+        (
+            "LayerNorm + ReLU backward",
+            (layers + 1) * (bwd_full + bwd_input),
+            chained_ms(lambda c: block_vjp(c)[0], g, reps=reps),
+        ),
+        ("two-hot projection + log-softmax cross-entropy gradient", 1, chained_ms(ce_grad, logits, reps=reps)),
     ]
 
 
