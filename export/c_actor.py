@@ -11,7 +11,7 @@ observation entry, so the C function refuses NaN and inf whatever the compiler's
 The emitted C:
 
 - ``int lac_act(const float *obs, float *action)``: one observation; returns 0, or 1 (and NaN actions)
-  for an observation with a NaN or inf entry. ``int lac_act_batch(const float *obs, float *action,
+  for an observation with a NaN or inf entry. ``long lac_act_batch(const float *obs, float *action,
   long n)``: ``n`` rows, returns how many were refused. ``const char *lac_description(void)``: the
   artifact's description (JSON).
 - weights as ``static const`` arrays, packed per dense layer in blocks of output channels
@@ -156,6 +156,12 @@ def _convert_node(n, consts: dict, width: dict) -> _Op:
             )
         return width[name]
 
+    for name in ins[1:] if t in ("Gemm", "MatMul", "Clip") else []:
+        if name and name not in consts:
+            raise CExportError(
+                f"{t} node {n.name or out!r}: its operand {name!r} is not a constant (the C generator "
+                f"bakes weights, biases and bounds into the code)"
+            )
     if t in ("Gemm", "MatMul"):
         x = ins[0]
         n_in = row(x)
@@ -489,6 +495,10 @@ long lac_act_batch(const float *obs, float *action, long n{extra_batch});
 /* The artifact's description (JSON): spaces, training run, parity figures. */
 const char *lac_description(void);
 
+/* LAC_OBS_DIM and LAC_ACT_DIM, for callers that load the compiled code (the Python native backend). */
+int lac_obs_dim(void);
+int lac_act_dim(void);
+
 #ifdef __cplusplus
 }}
 #endif
@@ -519,10 +529,20 @@ const char *lac_description(void);
 
 {prelude}
 {"".join(arrays)}
-static const char lac_description_text[] = {_c_string(description_text)};
+static const char lac_description_text[] = {{
+    {_c_bytes(description_text)}
+}};
 
 const char *lac_description(void) {{
     return lac_description_text;
+}}
+
+int lac_obs_dim(void) {{
+    return LAC_OBS_DIM;
+}}
+
+int lac_act_dim(void) {{
+    return LAC_ACT_DIM;
 }}
 
 int lac_act(const float *obs, float *action{extra_args}) {{
@@ -573,21 +593,12 @@ def _json_default(o):
     raise TypeError(f"{type(o).__name__} is not JSON-serialisable")
 
 
-def _c_string(text: str, width: int = 100) -> str:
-    """A C string literal (split into adjacent literals) holding ``text`` exactly."""
-    esc = text.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-    parts = [esc[i : i + width] for i in range(0, len(esc), width)] or [""]
-    # never split inside an escape sequence
-    fixed, carry = [], ""
-    for p in parts:
-        p = carry + p
-        cut = len(p) - (len(p) - len(p.rstrip("\\")))
-        trailing = len(p) - cut
-        carry = "\\" if trailing % 2 else ""
-        fixed.append(p[:-1] if carry else p)
-    if carry:
-        fixed[-1] += carry
-    return "\n    ".join(f'"{p}"' for p in fixed)
+def _c_bytes(text: str, per_line: int = 24) -> str:
+    """``text`` (UTF-8, NUL-terminated) as a char array's initialiser: unlike a string literal, no length limit
+    (C99 compilers need take only 4095 characters in one, and -pedantic says so)."""
+    data = [*text.encode(), 0]
+    rows = [", ".join(str(b) for b in data[i : i + per_line]) for i in range(0, len(data), per_line)]
+    return ",\n    ".join(rows)
 
 
 __all__ = [

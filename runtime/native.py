@@ -108,14 +108,26 @@ def build(
     out: str | os.PathLike[str] | None = None,
     cc: str | None = None,
     native: bool = True,
+    verify: bool = True,
 ) -> Path:
     """Compile a verified C actor into a shared library with its JSON record (``<lib>.json``); return the path.
 
-    ``out`` defaults to the cache entry for the source, compiler and flags (reused if present and intact).
+    ``out`` defaults to the cache entry for the source, compiler, flags and CPU (reused if present and intact).
+    ``verify``: the source must carry its seal and match it, and its header the digest it records (an
+    unsealed or modified pair is refused); ``False`` builds it as it is, and the record says so.
+    ``native``: this CPU's SIMD (``-march=native``): the library then runs on this CPU model only.
     """
     c_path = Path(c_path)
     source = _read(c_path)
-    header, _ = verify_pair(c_path, source)
+    if verify:
+        header, state = verify_pair(c_path, source)
+        if state != "ok":
+            raise BackendError(
+                f"{c_path} carries no lac_sha256 seal on its last line, so it cannot be checked: it was cut or "
+                f"edited after export. Re-export it (lac export RUN_DIR --format c), or load it with verify=False"
+            )
+    else:
+        header = _read(c_path.parent / header_of(source))
     cc = cc or find_compiler()
     if cc is None:
         raise BackendError(
@@ -135,6 +147,9 @@ def build(
         + " ".join(flags).encode()
         + b"\0"
         + os.uname().machine.encode()
+        + b"\0"
+        + cpu_fingerprint().encode()
+        + (b"\0unverified" if not verify else b"")
     ).hexdigest()[:32]
     target = Path(out) if out is not None else cache_dir() / f"{key}.so"
     with _LOCK:
@@ -162,6 +177,9 @@ def build(
                     "compiler": cid,
                     "flags": flags,
                     "machine": os.uname().machine,
+                    # -march=native code runs on this CPU model only (an illegal instruction elsewhere)
+                    "cpu": cpu_fingerprint() if native else None,
+                    "source_verified": bool(verify),
                 }
             )
             side = Path(d) / "lib.so.json"
@@ -169,6 +187,21 @@ def build(
             os.replace(tmp, target)
             os.replace(side, sidecar_path(target))
     return target
+
+
+def cpu_fingerprint() -> str:
+    """This CPU's model and feature flags (a digest), what ``-march=native`` code depends on."""
+    model = flags = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name") and not model:
+                    model = line.split(":", 1)[1].strip()
+                elif line.startswith(("flags", "Features")) and not flags:
+                    flags = line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return hashlib.sha256(f"{os.uname().machine}|{model}|{flags}".encode()).hexdigest()[:16]
 
 
 def _check_library(path: Path) -> dict[str, Any]:
@@ -186,6 +219,12 @@ def _check_library(path: Path) -> dict[str, Any]:
         raise BackendError(f"{side} is not a LAC native library record")
     if json_digest_ok(record) is not True:
         raise BackendError(f"{side} failed its integrity check (its description_sha256 does not match)")
+    if record.get("machine") != os.uname().machine or (record.get("cpu") not in (None, cpu_fingerprint())):
+        raise BackendError(
+            f"{path} was built for another machine ({record.get('machine')}, with -march=native for its CPU); "
+            f"build it here from its .c (lac.load('policy.c')), or elsewhere with "
+            f"runtime.native.build(..., native=False) for any CPU of that architecture"
+        )
     digest = sha256_bytes(_read(path))
     if record.get("sha256") != digest:
         raise BackendError(
@@ -210,6 +249,7 @@ class NativeBackend(_PerThread):
             self._act = lib.lac_act
             self._batch = lib.lac_act_batch
             describe = lib.lac_description
+            code_dims = (lib.lac_obs_dim(), lib.lac_act_dim())  # the sizes compiled in, whatever the text says
         except AttributeError as e:
             raise BackendError(f"{source} is not a LAC C actor (missing {e})") from None
         self._act.argtypes = [ctypes.c_void_p, ctypes.c_void_p]
@@ -235,6 +275,10 @@ class NativeBackend(_PerThread):
                 f"{source}: its description does not give the actor's sizes (c.obs_dim, c.act_dim); "
                 f"re-export it with lac export --format c"
             ) from None
+        if (self.obs_dim, self.act_dim) != code_dims:
+            raise BackendError(
+                f"{source}: its description gives sizes {(self.obs_dim, self.act_dim)}, its code {code_dims}"
+            )
         for key, dim in (("observation_space", self.obs_dim), ("action_space", self.act_dim)):
             space = self.metadata.get(key)
             if space is not None and int(np.prod(space.get("shape", [dim]))) != dim:
@@ -247,20 +291,18 @@ class NativeBackend(_PerThread):
         """A ``.c`` actor (compiled into the cache on first use) or a built ``.so`` with its ``.json`` record."""
         path = Path(path)
         if path.suffix == ".c":
-            source = _read(path)
-            if verify:
-                _, state = verify_pair(path, source)
-            else:
-                state = "unverified"
-            lib = build(path)
+            lib = build(path, verify=verify)  # with verify, refuses an unsealed or modified pair before compiling
             backend = cls(lib, source=str(path))
-            backend.integrity = {"ok": "verified", "absent": "absent"}.get(state, state)
+            backend.integrity = "verified" if verify else "unverified"
             backend.library = lib
             return backend
+        integrity = "unverified"
         if verify:
-            _check_library(path)
+            record = _check_library(path)
+            # a library built from a source nobody checked is not vouched for by its record
+            integrity = "verified" if record.get("source_verified") else "absent"
         backend = cls(path, source=str(path))
-        backend.integrity = "verified" if verify else "unverified"
+        backend.integrity = integrity
         backend.library = path
         return backend
 

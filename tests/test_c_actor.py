@@ -156,10 +156,12 @@ def test_an_unknown_operator_is_refused_by_name():
         generate(erf, "g.h", {})
 
 
-def test_the_c_export_of_a_run_passes_its_gate_and_compiles_clean(c_exports, tmp_path):
-    c_path = c_exports["float32"]
-    meta = c_exports["meta"]["float32"]
-    assert meta["parity"]["reference"] == "jax" and meta["parity"]["max_abs"] <= 1e-5
+@pytest.mark.parametrize("precision", ["float32", "int8"])
+def test_the_c_export_of_a_run_passes_its_gate_and_compiles_clean(c_exports, tmp_path, precision):
+    c_path = c_exports[precision]
+    meta = c_exports["meta"][precision]
+    assert meta["parity"]["reference"] == "jax"
+    assert meta["parity"]["max_abs"] <= (1e-5 if precision == "float32" else 0.3)
     assert meta["artifact"] == "c" and meta["c"]["generator_version"] == c_actor.GENERATOR_VERSION
     header = c_path.with_suffix(".h").read_text()
     for needle in (
@@ -318,6 +320,17 @@ def test_a_tampered_c_actor_or_library_is_refused(c_exports, tmp_path, monkeypat
     )
     with pytest.raises(LoadError, match="does not match the digest"):
         lac.load(d / "policy.c")
+    # a source without its seal (cut, or the seal stripped) is refused before anything is compiled
+    (d / "policy.h").write_text(src.with_suffix(".h").read_text())
+    (d / "policy.c").write_text(text[: text.rindex("/* lac_sha256: ")])
+    builds = len(list((tmp_path / "cache").glob("*.so")))
+    with pytest.raises(LoadError, match="carries no lac_sha256 seal"):
+        lac.load(d / "policy.c")
+    assert len(list((tmp_path / "cache").glob("*.so"))) == builds
+    with pytest.warns(RuntimeWarning, match="integrity check skipped"):
+        unchecked = lac.load(d / "policy.c", verify=False)  # the user's call: built as it is, said so
+    assert unchecked.integrity == "unverified"
+    (d / "policy.c").write_text(text)
     (d / "policy.h").write_text(src.with_suffix(".h").read_text())
     assert lac.load(d).backend == "native"  # a directory with policy.c
     lib = next((tmp_path / "cache").glob("*.so"))
@@ -328,7 +341,15 @@ def test_a_tampered_c_actor_or_library_is_refused(c_exports, tmp_path, monkeypat
         lac.load(lib)
     assert lac.load(d / "policy.c").backend == "native"  # a damaged cache entry is rebuilt
     record = json.loads((lib.parent / (lib.name + ".json")).read_text())
-    assert record["format"] == "lac-native" and record["source_sha256"]
+    assert record["format"] == "lac-native" and record["source_sha256"] and record["source_verified"]
+    # a -march=native library from another CPU is refused (it could stop on an illegal instruction)
+    from runtime.integrity import seal_json
+
+    other = {k: v for k, v in record.items() if k != "description_sha256"}
+    other["cpu"] = "0" * 16
+    (lib.parent / (lib.name + ".json")).write_text(json.dumps(seal_json(other)))
+    with pytest.raises(LoadError, match="built for another machine"):
+        lac.load(lib)
 
 
 def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch):
