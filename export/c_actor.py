@@ -37,7 +37,7 @@ from lac.errors import UserError
 from runtime.integrity import seal_c
 
 GENERATOR_VERSION = "1"
-DEFAULT_BLOCK = 64  # output channels per packed block (measured in benchmarks/native_latency.py)
+DEFAULT_BLOCK = 64  # output channels per packed block: SIMD hosts (16 suits a Cortex-M; docs/edge.md)
 
 # tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (beyond: +-1, where float tanh is 1 within 3e-8). The
 # coefficients were fitted here by weighted linear least squares on Chebyshev nodes (float64); in

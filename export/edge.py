@@ -126,7 +126,8 @@ static void measure(const float *obs, float *action) {
         if (t < best) best = t;
     }
     printf("ticks %lu\\n", (unsigned long)best);
-    /* the stack lac_act uses: paint 32 KiB below this frame, call, find the deepest word changed */
+    /* the stack lac_act uses: paint 32 KiB below this frame, call, find the deepest word changed (so at most
+       32 KiB can be seen; the actors here use 2-5 KiB) */
     lo = (volatile uint32_t *)((char *)&sp_mark - 32768);
     for (p = lo; p < (volatile uint32_t *)((char *)&sp_mark - 256); ++p) *p = 0xa5a5a5a5u;
     lac_act(obs, action);

@@ -265,6 +265,9 @@ def _make_call(entry, fn, inputs, backend, protocol: Protocol, ref):
     return _jax_runner(fn, inputs)
 
 
+_NATIVE_WORK: list = []  # the reference graphs' C sources, kept while their runners time them
+
+
 def _native_reference(model: bytes, inputs):
     """A reference graph as C, compiled into the native cache; None for a graph the generator does not convert
     (a generative one: it takes noise, and its sampling loop uses operators beyond the deterministic set)."""
@@ -278,7 +281,9 @@ def _native_reference(model: bytes, inputs):
         src, hdr, _ = generate(model, "reference.h", {})
     except CExportError:
         return None
-    d = Path(tempfile.mkdtemp(prefix="lac-bench-native-"))
+    work = tempfile.TemporaryDirectory(prefix="lac-bench-native-")  # removed when the command ends
+    _NATIVE_WORK.append(work)
+    d = Path(work.name)
     (d / "reference.c").write_text(src)
     (d / "reference.h").write_text(hdr)
     return native_runner(d / "reference.c", inputs)

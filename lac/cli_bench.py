@@ -24,7 +24,7 @@ def add(sub) -> None:
     )
     lat.add_argument("policies", nargs="*", metavar="POLICY", help="exported LAC policies or run directories")
     lat.add_argument("--baselines", default="all", help="all, none, or a comma list such as IDQL,FBRAC")
-    lat.add_argument("--backend", default="onnxruntime", help="onnxruntime, tflite, jax, or all")
+    lat.add_argument("--backend", default="onnxruntime", help="onnxruntime, tflite, native, jax, or all")
     lat.add_argument("--warmup", type=int, default=100)
     lat.add_argument("--iters", type=int, default=10_000)
     lat.add_argument("--threads", type=int, default=1)

@@ -58,8 +58,8 @@ def _compiler_id(cc: str) -> str:
 
 def native_flags(cc: str) -> list[str]:
     """This machine's SIMD, where the compiler takes the flags: ``-march=native`` (x86-64 and aarch64 gcc/clang)
-    and, on x86-64, 512-bit vectors where the CPU has them (LAC-S: 3.0 against 3.5 us per action here, int8
-    weights 4.2 against 7.0; benchmarks/native_latency.py)."""
+    and, on x86-64, 512-bit vectors where the CPU has them (in exploratory C loops on this project's machine,
+    LAC-S took 3.0 against 3.5 us per action with them, int8 weights 4.2 against 7.0; docs/edge.md)."""
     flags: list[str] = []
     with tempfile.TemporaryDirectory(prefix="lac-cc-") as d:
         probe = Path(d) / "p.c"
