@@ -333,7 +333,7 @@ def test_a_tampered_c_actor_or_library_is_refused(c_exports, tmp_path, monkeypat
     (d / "policy.c").write_text(text)
     (d / "policy.h").write_text(src.with_suffix(".h").read_text())
     assert lac.load(d).backend == "native"  # a directory with policy.c
-    lib = next((tmp_path / "cache").glob("*.so"))
+    lib = lac.load(d / "policy.c")._backend.library  # the checked build (the cache holds an unchecked one too)
     damaged = lib.read_bytes()[:-16] + b"\0" * 16
     lib.unlink()  # a new file: the loaded library's pages stay as they were
     lib.write_bytes(damaged)
