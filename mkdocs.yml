@@ -30,6 +30,7 @@ nav:
       - Data and your own data: guide/data.md
       - Users' own data in depth: own_data.md
       - Training and presets: guide/training.md
+      - Fine-tuning online: guide/finetuning.md
       - Actor families and baselines: families.md
       - Export and deployment: guide/deployment.md
       - The C actor on the edge: edge.md
@@ -41,6 +42,7 @@ nav:
       - Experiments: experiments/index.md
       - Table 3 on scene: experiments/scene-table3-20k.md
       - A Table-2 row on scene: experiments/scene-table2-20k.md
+      - Offline-to-online on scene: experiments/scene-finetune-20k.md
       - Table 5, faithful baselines: experiments/table5-faithful-20k.md
       - Table 3 at 100K: experiments/table3-100k.md
       - LAC vs TD3+BC at 100K: experiments/lac-vs-td3bc-100k.md

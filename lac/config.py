@@ -22,12 +22,17 @@ RESUME_SETTINGS = (
     "data_dir",
     "generate_data",
     "updates_per_call",
+    "eval_envs",
 )
 
 
 # What may change between training and acting: how many candidates a ranking family draws and how many steps
 # CAC's sampler takes (its consistency model maps any noise level to an action). The trained parameters do not
 # depend on them; `lac eval` and `lac export` take them to evaluate and deploy another inference of one run.
+# What a resumed run may also set: how it fine-tunes online after its offline steps (lac finetune). Once the online
+# steps have begun only online_steps may change (the run has already explored with the others).
+ONLINE_SETTINGS = ("online_steps", "online_noise", "online_buffer_size", "online_sampling")
+
 INFERENCE_SETTINGS = ("num_samples", "consistency_sample_steps")
 
 
@@ -134,6 +139,17 @@ class Config:
     updates_per_call: int = 1
     """Gradient steps fused into one device call (lax.scan; batches sampled at once and uploaded once): on CPU the
     same run bit for bit whatever the value; 1 suits a CPU, more a GPU, where a lac-s step is launch-bound."""
+    # ---- online fine-tuning (after the offline steps)
+    online_steps: int = 0
+    """Environment steps of online fine-tuning after the offline steps, one gradient step each (lac finetune)."""
+    online_noise: float = 0.1
+    """Std of the Gaussian noise a deterministic actor explores with online (clipped to [-1, 1]); a generative
+    family explores with its own noise."""
+    online_buffer_size: int = 1_000_000
+    """Rows of the online buffer (4 x (obs + act + 4) bytes each); when full, its oldest episodes go."""
+    online_sampling: Literal["union", "half"] = "union"
+    """Online batches: uniform over offline and online transitions together (union, the FQL paper's), or half of
+    each batch from each (half)."""
     # ---- bookkeeping
     log_every: int = 1000
     """Steps between logged diagnostics (metrics.jsonl)."""
@@ -141,6 +157,9 @@ class Config:
     """Steps between evaluations (eval.jsonl)."""
     eval_episodes: int = 50
     """Episodes per evaluation (0: none)."""
+    eval_envs: int = 1
+    """Environments an evaluation steps side by side, one policy call per step for all of them (1: one at a time,
+    the faster on a CPU, where the simulator's step dominates: docs/benchmarks.md)."""
     checkpoint_every: int = 10_000
     """Steps between checkpoints."""
     keep_checkpoints: int = 3
@@ -190,13 +209,20 @@ class Config:
             ((self.v_min is None) == (self.v_max is None), "give both v_min and v_max, or neither"),
             (self.v_min is None or self.v_max is None or self.v_min < self.v_max, "v_min must be < v_max"),
             (self.eval_every >= 1 and self.log_every >= 1 and self.checkpoint_every >= 1, "intervals must be >= 1"),
-            (self.updates_per_call >= 1, "updates_per_call must be >= 1"),
+            (self.updates_per_call >= 1 and self.eval_envs >= 1, "updates_per_call and eval_envs must be >= 1"),
+            (self.online_steps >= 0 and self.online_noise >= 0, "online_steps and online_noise must be >= 0"),
+            (self.online_buffer_size >= 2, "online_buffer_size must be >= 2"),
             (self.eval_episodes >= 0 and self.keep_checkpoints >= 1, "eval_episodes >= 0, keep_checkpoints >= 1"),
         ]
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(msg)
         return self
+
+    @property
+    def total_steps(self) -> int:
+        """The run's last step: the offline steps, then the online ones."""
+        return self.steps + self.online_steps
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), indent=2)

@@ -323,3 +323,19 @@ def test_a_call_never_runs_past_a_log_evaluation_or_checkpoint_step():
     assert steps_to_boundary(20, 100, 8, (10, 25)) == 5  # to the checkpoint at 25
     assert steps_to_boundary(96, 100, 8, (1000,)) == 4  # to the run's end
     assert steps_to_boundary(5, 100, 1, (10,)) == 1
+
+
+def test_a_run_evaluated_over_side_by_side_environments_trains_the_same_state(tmp_path, tiny_data_dir):
+    """eval_envs > 1 evaluates with one batched policy call per step (its environments built once for the run);
+    evaluation never touches the training stream, so the state is the serial-evaluation run's, and its record
+    holds every episode."""
+    quiet = {"log": lambda *_: None}
+    base = dict(steps=20, eval_every=20, eval_episodes=2, checkpoint_every=10)
+    train(tiny_cfg(tiny_data_dir, **base), run_dir=tmp_path / "serial", **quiet)
+    train(tiny_cfg(tiny_data_dir, eval_envs=2, **base), run_dir=tmp_path / "side", **quiet)
+    _, a, _, _ = restore(tmp_path / "serial", make_env=False)
+    _, b, _, _ = restore(tmp_path / "side", make_env=False)
+    for x, y in zip(leaves(a), leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    evals = [json.loads(ln) for ln in (tmp_path / "side" / "eval.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in evals] == [20] and evals[0]["episodes"] == 2

@@ -41,3 +41,24 @@ def test_a_video_refuses_what_it_cannot_write(tmp_path):
     env.reset(seed=0)
     with pytest.raises(VideoError, match="render_mode"):
         Recorder(tmp_path / "x.gif", "p").frame(env, 0, 0, None, False)
+
+
+def test_a_batched_evaluation_plays_the_serial_episodes_and_records_them_alike(tmp_path):
+    """``envs`` > 1: one policy call per step for all environments, each episode with its own seed, so a policy
+    whose rows are independent plays exactly the serial episodes; recorded episodes that ran side by side in two
+    slots come out one after the other, frame for frame as a serial recording."""
+    rows = lambda obs: np.stack([_act(o) for o in obs])  # noqa: E731  (the same controller, row by row)
+    serial = evaluate(_act, ENV, episodes=7, seed=4, per_episode=True)
+    assert evaluate(rows, ENV, episodes=7, seed=4, per_episode=True, envs=3) == serial
+    a = Recorder(tmp_path / "a.gif", "p", only=(1, 5), every=3)
+    b = Recorder(tmp_path / "b.gif", "p", only=(1, 5), every=3)
+    evaluate(_act, ENV, episodes=7, seed=4, recorder=a)
+    evaluate(rows, ENV, episodes=7, seed=4, recorder=b, envs=3)  # episodes 1 and 5 play in slots 1 and 2
+    assert len(a.frames) == len(b.frames) > 4 and a.hold == b.hold
+    # every frame's overlay (seed, step, success) is the serial one's, and the first episode's frames are equal
+    # pixel for pixel (MuJoCo's tracking camera keeps state between renders of one env, so a later episode's
+    # picture depends on which episodes that env rendered before)
+    band = a.frames[0].shape[0] // 16
+    assert all(np.array_equal(x[:band], y[:band]) for x, y in zip(a.frames, b.frames))
+    first = a.hold.index(max(a.hold)) + 1  # the frames up to the first episode's held outcome
+    assert all(np.array_equal(x, y) for x, y in zip(a.frames[:first], b.frames[:first]))

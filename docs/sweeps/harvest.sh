@@ -1,7 +1,7 @@
 #!/bin/bash
 # Keep what a sweep has finished before its machine goes: every run of SWEEP_DIR whose summary.json is at its
 # planned steps gets its small files (config, metadata, metrics, evaluations, summary, learning curve) copied to
-# docs/results/runs/PREFIX-<preset>-s<seed>, once; with --zoo, seed 0 of a preset not yet in the zoo (or carded from an
+# docs/results/runs/PREFIX-<preset>-s<seed>, once; with --zoo, seed 0 of a preset trained offline and not yet in the zoo (or carded from an
 # earlier checkpoint of the run) becomes a zoo entry (`lac zoo add`: its ONNX artifact, 50 seeded episodes, a card and a video). Idempotent: run it as
 # often as you like, e.g. after each stage of a sweep (the Table 5 lanes do).
 #   bash docs/sweeps/harvest.sh SWEEP_DIR PREFIX [--zoo]
@@ -18,7 +18,8 @@ for run in "$DIR"/runs/*/; do
   python -P - "$run" <<'PY' || continue
 import json, sys
 run = sys.argv[1]
-done = json.load(open(f"{run}/summary.json")).get("steps") == json.load(open(f"{run}/config.json"))["steps"]
+cfg = json.load(open(f"{run}/config.json"))
+done = json.load(open(f"{run}/summary.json")).get("steps") == cfg["steps"] + cfg.get("online_steps", 0)
 sys.exit(0 if done else 1)
 PY
   cell=$(basename "$run"); short=${cell#*-task[0-9]-}                    # puzzle-3x3-task1-fql-s1 -> fql-s1
@@ -30,7 +31,8 @@ PY
     done
     echo "harvested $run -> $dest"
   fi
-  if [ "$ZOO" = "--zoo" ] && [ "${short##*-s}" = "0" ]; then
+  online=$(python -P -c "import json, sys; print(json.load(open(sys.argv[1])).get('online_steps', 0))" "$run/config.json")
+  if [ "$ZOO" = "--zoo" ] && [ "${short##*-s}" = "0" ] && [ "$online" = "0" ]; then  # (fine-tuned runs stay runs)
     preset=${short%-s0}; task=$(echo "$cell" | sed -E 's/^(.*-task[0-9])-.*/\1/')
     # a preset as it is enters the zoo; an ablation (lac-s-n_step1, ...) stays a run
     python -P -c "import sys; from lac.config import PRESETS; sys.exit(sys.argv[1] not in PRESETS)" "$preset" || continue

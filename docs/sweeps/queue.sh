@@ -16,16 +16,52 @@ ROOT=$(realpath "${1:-$HOME/lac-sweeps}"); CPU=${2:-0}
 SRC=$(cd "$(dirname "$0")/../.." && pwd)
 export PYTHONPATH=$SRC${PYTHONPATH:+:$PYTHONPATH}  # this snapshot's packages before any installed ones
 export LAC_RESULTS_REPO=${LAC_RESULTS_REPO:-$SRC}
+export LAC_GENERATE_NO_WAIT=1  # a cell whose dataset the other lane is generating is left to that lane
 cd "$SRC"
 ORDER=${3:-docs/sweeps/queue_order.txt}
-while read -r -u 3 spec prefix cell rest; do
-  case "$spec" in ''|'#'*) continue ;; esac
-  cell=${cell%$'\r'}
-  if [ -z "$cell" ]; then echo "skipped a line without a cell: $spec $prefix" >&2; continue; fi
-  name=$(python -P -c "import sys, tomllib; print(tomllib.load(open(sys.argv[1], 'rb'))['name'])" "docs/sweeps/$spec")
-  dir="$ROOT/$name"
-  echo "$(date -u +%FT%TZ) lane $CPU: $cell ($spec, code $(git rev-parse --short HEAD))"
-  taskset -c "$CPU" nice -n 19 lac sweep "docs/sweeps/$spec" --dir "$dir" --only "$cell" \
-    --jobs 1 --cpus-per-run 1 --no-progress </dev/null || true
-  taskset -c "$CPU" nice -n 19 bash docs/sweeps/harvest.sh "$dir" "$prefix" --zoo </dev/null
-done 3< "$ORDER"
+finished() {  # the run directory $1 has its summary at all its steps (offline and online)
+  python -P - "$1" <<'PY'
+import json, os, sys
+run = sys.argv[1]
+if not os.path.exists(f"{run}/summary.json"):
+    sys.exit(1)
+cfg = json.load(open(f"{run}/config.json"))
+sys.exit(0 if json.load(open(f"{run}/summary.json")).get("steps") == cfg["steps"] + cfg.get("online_steps", 0) else 1)
+PY
+}
+# The order file is read again after every cell this lane trains, so a line added (or moved) while the queue runs
+# is seen at the next cell; a pass that trains nothing (every cell finished, failed here, or held by the other
+# lane) ends the lane.
+declare -A settled  # cells finished, or failed in this lane (not retried by it)
+while :; do
+  trained=0
+  while read -r -u 3 spec prefix cell rest; do
+    case "$spec" in ''|'#'*) continue ;; esac
+    cell=${cell%$'\r'}
+    if [ -z "$cell" ]; then echo "skipped a line without a cell: $spec $prefix" >&2; continue; fi
+    [ -n "${settled[$cell]:-}" ] && continue
+    name=$(python -P -c "import sys, tomllib; print(tomllib.load(open(sys.argv[1], 'rb'))['name'])" "docs/sweeps/$spec")
+    dir="$ROOT/$name"
+    if finished "$dir/runs/$cell"; then
+      settled[$cell]=1
+      taskset -c "$CPU" nice -n 19 bash docs/sweeps/harvest.sh "$dir" "$prefix" --zoo </dev/null
+      continue
+    fi
+    [ -f "$dir/runs/$cell/.lock" ] && ! flock -n "$dir/runs/$cell/.lock" true && continue  # the other lane's
+    echo "$(date -u +%FT%TZ) lane $CPU: $cell ($spec, code $(git rev-parse --short HEAD))"
+    taskset -c "$CPU" nice -n 19 lac sweep "docs/sweeps/$spec" --dir "$dir" --only "$cell" \
+      --jobs 1 --cpus-per-run 1 --no-progress </dev/null
+    rc=$?
+    if finished "$dir/runs/$cell"; then
+      settled[$cell]=1; trained=1
+      taskset -c "$CPU" nice -n 19 bash docs/sweeps/harvest.sh "$dir" "$prefix" --zoo </dev/null
+      break  # read the order again
+    fi
+    # busy (the other lane holds the run's lock: tried again on a later pass), or failed (this lane leaves it)
+    if flock -n "$dir/runs/$cell/.lock" true 2>/dev/null; then
+      echo "$(date -u +%FT%TZ) lane $CPU: $cell did not finish (exit $rc); this lane leaves it"; settled[$cell]=1
+    fi
+  done 3< "$ORDER"
+  [ "$trained" = 1 ] || break
+done
+echo "$(date -u +%FT%TZ) lane $CPU: nothing left to train"

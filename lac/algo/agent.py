@@ -151,10 +151,14 @@ class LAC:
         critic_params = state.critic_target if self.family.critic_at_inference else None  # as IDQL's, CAC's code
         return lambda obs, noise=None: self.sample_actions(actor_params, obs, noise, critic_params)
 
-    def host_policy(self):
+    def jit_act(self):
+        """``(actor_params, critic_params or None, obs, noise [1, ...] or None) -> action``, one observation, jitted."""
+        return jax.jit(lambda ap, cp, o, z: self.sample_actions(ap, o[None], z, cp)[0])
+
+    def host_policy(self, batched: bool = False):
         """``(state, seed) -> (obs -> action)`` for evaluation, jitted once; a family's noise comes from
-        ``numpy.random.default_rng(seed)``, drawn as the runtime draws it."""
-        fn = jax.jit(lambda ap, cp, o, z: self.sample_actions(ap, o[None], z, cp)[0])
+        ``numpy.random.default_rng(seed)``, drawn as the runtime draws it. ``batched``: ``obs`` is ``[B, obs_dim]``."""
+        fn = jax.jit(lambda ap, cp, o, z: self.sample_actions(ap, o, z, cp)) if batched else self.jit_act()
         shape = self.family.noise_shape()
 
         def bind(state: TrainState, seed: int):
@@ -163,7 +167,8 @@ class LAC:
             if not shape:
                 return lambda o: np.asarray(fn(ap, cp, o, None))
             rng = np.random.default_rng(seed)
-            return lambda o: np.asarray(fn(ap, cp, o, rng.standard_normal((1, *shape), dtype=np.float32)))
+            rows = lambda o: len(o) if batched else 1  # noqa: E731
+            return lambda o: np.asarray(fn(ap, cp, o, rng.standard_normal((rows(o), *shape), dtype=np.float32)))
 
         return bind
 

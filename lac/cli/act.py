@@ -22,6 +22,13 @@ def add_eval(sub) -> None:
     p.add_argument("--checkpoint", default=None, help="a specific checkpoint file")
     p.add_argument("--episodes", type=int, default=50, help="episodes (default 50)")
     p.add_argument(
+        "--envs",
+        type=int,
+        default=1,
+        help="environments stepped side by side, one policy call per step for all (default 1: on a CPU the "
+        "simulator's step dominates; docs/benchmarks.md)",
+    )
+    p.add_argument(
         "--seed", type=int, default=0, help="seed of the episodes and of a generative policy's noise (default 0)"
     )
     p.add_argument("--json", default=None, metavar="OUT", help="also write the result as JSON")
@@ -45,6 +52,8 @@ def run_eval(args) -> int:
 
     if (args.run_dir is None) == (args.policy is None):
         raise UserError("give a run directory or --policy PATH (one of them)")
+    if args.envs < 1:
+        raise UserError("--envs must be >= 1")
     if args.policy is not None:
         import lac
 
@@ -55,7 +64,9 @@ def run_eval(args) -> int:
         if not env_id:
             raise UserError("the policy does not name its env; pass --env")
         recorder = _recorder(args, f"{policy.metadata.get('preset', 'policy')} ({Path(args.policy).name})")
-        res = evaluate(policy.act, env_id, args.episodes, seed=args.seed, progress=True, recorder=recorder)
+        res = evaluate(
+            policy.act, env_id, args.episodes, seed=args.seed, progress=True, recorder=recorder, envs=args.envs
+        )
         res.update(policy=str(policy.source), env=env_id, training_step=policy.metadata.get("training_step"))
     else:
         from lac.data.own import to_env_action
@@ -65,16 +76,17 @@ def run_eval(args) -> int:
         env_id = args.env or run.metadata["env_id"]
         if env_id is None:
             raise UserError(f"{args.run_dir} was trained without an evaluation environment; pass --env ID")
-        act = run.agent.host_policy()(state, args.seed)
+        act = run.agent.host_policy(batched=args.envs > 1)(state, args.seed)
         space = run.metadata["action_space"]
         recorder = _recorder(args, f"{run.cfg.preset} (step {step})")
         res = evaluate(
             lambda o: to_env_action(act(o), space["low"], space["high"]),
-            env_id if (args.env or recorder) else run.env,
+            env_id if (args.env or recorder or args.envs > 1) else run.env,
             args.episodes,
             seed=args.seed,
             progress=True,
             recorder=recorder,
+            envs=args.envs,
         )
         res.update(run_dir=str(args.run_dir), checkpoint=str(path), step=step, env=env_id)
     res["seed"] = args.seed

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from lac.cli import act as cli_act
 from lac.cli import bench as cli_bench
+from lac.cli import finetune as cli_finetune
 from lac.cli import zoo as cli_zoo
 
 
@@ -112,9 +113,9 @@ def _run_data(args) -> int:
     return 0
 
 
-def _config_options(parser: argparse.ArgumentParser) -> None:
-    """One ``--field`` option per Config field, typed from its annotation, its help the field's docstring
-    (default: the preset's)."""
+def _config_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
+    """One ``--field`` option per Config field (or per field ``only`` names), typed from its annotation, its help
+    the field's docstring (default: the preset's)."""
     import dataclasses
     import typing
 
@@ -122,7 +123,7 @@ def _config_options(parser: argparse.ArgumentParser) -> None:
 
     hints, help_text = typing.get_type_hints(Config), field_help()
     for f in dataclasses.fields(Config):
-        if f.name == "preset":
+        if f.name == "preset" or (only is not None and f.name not in only):
             continue
         t = hints[f.name]
         flag = "--" + f.name.replace("_", "-")
@@ -214,16 +215,16 @@ def config_from_args(args):
 
 def resume_settings_from_args(args) -> dict:
     """The options `lac train --resume` takes (``RESUME_SETTINGS``); any other option given is an error."""
-    from lac.config import RESUME_SETTINGS
+    from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS
     from lac.core.errors import UserError
 
     given = _given(args)
-    fixed = sorted(k for k in given if k not in RESUME_SETTINGS)
+    fixed = sorted(k for k in given if k not in RESUME_SETTINGS + ONLINE_SETTINGS)
     if fixed:
         flags = ", ".join("--" + k.replace("_", "-") for k in fixed)
         raise UserError(
             f"a resumed run keeps its saved config: {flags} cannot change with --resume (only "
-            + ", ".join("--" + k.replace("_", "-") for k in RESUME_SETTINGS)
+            + ", ".join("--" + k.replace("_", "-") for k in RESUME_SETTINGS + ONLINE_SETTINGS)
             + ")"
         )
     return given
@@ -418,6 +419,7 @@ def _run_report(args) -> int:
 COMMANDS = {
     "data": (_add_data, _run_data),
     "train": (_add_train, _run_train),
+    "finetune": (cli_finetune.add, cli_finetune.run),
     "eval": (cli_act.add_eval, cli_act.run_eval),
     "export": (cli_act.add_export, cli_act.run_export),
     "sweep": (_add_sweep, _run_sweep),

@@ -93,7 +93,7 @@ def default_name(cfg) -> str:
 
     name = parse(cfg.env)
     task = f"-task{name.task}" if getattr(name, "task", None) else ""
-    return f"{name.env}{task}/{cfg.preset}"
+    return f"{name.env}{task}/{cfg.preset}{'-online' if cfg.online_steps else ''}"  # (a run fine-tuned online)
 
 
 def add_entry(

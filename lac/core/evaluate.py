@@ -105,6 +105,7 @@ def evaluate(
     progress: bool = False,
     recorder=None,
     per_episode: bool = False,
+    envs: int = 1,
 ) -> dict:
     """Run ``episodes`` episodes with ``act(obs) -> action``; report success rate, return and length.
 
@@ -113,8 +114,15 @@ def evaluate(
     ``recorder`` (:class:`lac.core.video.Recorder`) renders its episodes' frames after each step; the env
     must then render (``make_env(id, render=True)``), and nothing the policy sees changes. ``per_episode``:
     also each episode's seed, success and return (what a zoo card records).
+
+    ``envs`` > 1 steps that many environments side by side (``env_or_id`` an id, or a list of envs), with one
+    ``act`` call per step on a batch ``[envs, obs_dim]`` (a finished slot's row repeats its last observation, so
+    the batch keeps one shape). Slot ``k`` plays episodes ``k, k + envs, ...``, each reset with its own seed, so a
+    policy whose rows do not depend on each other gives exactly the serial evaluation's episodes.
     """
     seeds = [episode_seed(seed, ep) for ep in range(episodes)]
+    if envs > 1 and episodes > 1:
+        return _evaluate_batched(act, env_or_id, seeds, min(int(envs), episodes), progress, recorder, per_episode)
     env = make_env(env_or_id, render=recorder is not None) if isinstance(env_or_id, str) else env_or_id
     low = np.asarray(env.action_space.low, np.float32)
     high = np.asarray(env.action_space.high, np.float32)
@@ -140,6 +148,69 @@ def evaluate(
         successes.append(success_of(info))
         returns.append(ret)
         lengths.append(length)
+    return _result(seeds, successes, returns, lengths, per_episode)
+
+
+def _evaluate_batched(act, env_or_id, seeds, n, progress, recorder, per_episode) -> dict:
+    """:func:`evaluate` over ``n`` environments stepped together (slot ``k``: episodes ``k, k + n, ...``)."""
+    episodes = len(seeds)
+    plan = [list(range(k, episodes, n)) for k in range(n)]
+    if isinstance(env_or_id, str):  # only a slot that plays a recorded episode renders
+        wanted = [recorder is not None and any(recorder.wants(e) for e in p) for p in plan]
+        slots = [make_env(env_or_id, render=w) for w in wanted]
+    else:
+        slots = list(env_or_id)
+        if len(slots) < n:
+            raise ValueError(f"a batched evaluation over {n} environments was given {len(slots)}")
+    low = np.asarray(slots[0].action_space.low, np.float32)
+    high = np.asarray(slots[0].action_space.high, np.float32)
+    successes: list = [None] * episodes
+    returns, lengths = [0.0] * episodes, [0] * episodes
+    nxt = [0] * n  # each slot's position in its plan
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc="eval", unit="ep", leave=False)
+
+    def begin(k: int) -> np.ndarray:
+        ep = plan[k][nxt[k]]
+        obs, info = slots[k].reset(seed=seeds[ep])
+        if recorder is not None:
+            recorder.frame(slots[k], ep, 0, success_of(info), False, seed=seeds[ep])
+        return np.asarray(obs, np.float32)
+
+    obs = np.stack([begin(k) for k in range(n)])
+    live = [True] * n
+    while any(live):
+        actions = np.asarray(act(obs), np.float32)
+        for k in range(n):
+            if not live[k]:
+                continue
+            ep = plan[k][nxt[k]]
+            o, reward, terminated, truncated, info = slots[k].step(np.clip(actions[k], low, high))
+            returns[ep] += float(reward)
+            lengths[ep] += 1
+            done = terminated or truncated
+            if recorder is not None:
+                recorder.frame(slots[k], ep, lengths[ep], success_of(info), done, seed=seeds[ep])
+            obs[k] = np.asarray(o, np.float32)
+            if done:
+                successes[ep] = success_of(info)
+                if bar is not None:
+                    bar.update(1)
+                nxt[k] += 1
+                if nxt[k] < len(plan[k]):
+                    obs[k] = begin(k)
+                else:
+                    live[k] = False
+    if bar is not None:
+        bar.close()
+    return _result(seeds, successes, returns, lengths, per_episode)
+
+
+def _result(seeds, successes, returns, lengths, per_episode) -> dict:
+    episodes = len(seeds)
     reported = episodes and all(s is not None for s in successes)
     extra = {}
     if per_episode:

@@ -55,8 +55,17 @@ class Recorder:
                 ) from e
         self.label, self.episodes, self.every, self.fps = label, int(episodes), int(every), int(fps)
         self.only = None if only is None else frozenset(int(e) for e in only)  # these episodes instead of the first
-        self.frames: list[np.ndarray] = []
-        self.hold: list[int] = []  # each frame's duration, in frame intervals
+        self._episodes: dict[int, list[tuple[np.ndarray, int]]] = {}  # episode -> its frames and their durations
+
+    @property
+    def frames(self) -> list[np.ndarray]:
+        """The frames, episode by episode in episode order (a batched evaluation renders them interleaved)."""
+        return [f for ep in sorted(self._episodes) for f, _ in self._episodes[ep]]
+
+    @property
+    def hold(self) -> list[int]:
+        """Each frame's duration, in frame intervals."""
+        return [h for ep in sorted(self._episodes) for _, h in self._episodes[ep]]
 
     def wants(self, episode: int) -> bool:
         return episode in self.only if self.only is not None else episode < self.episodes
@@ -74,15 +83,17 @@ class Recorder:
             raise VideoError("the environment renders no RGB frame: make it with render_mode='rgb_array'")
         flag = "-" if success is None else ("yes" if success >= 1.0 else "no")
         which = f"seed {seed}" if seed is not None else f"ep {episode}"
-        self.frames.append(overlay(np.asarray(image), f"{self.label}  {which}  step {step}  success {flag}"))
-        self.hold.append(1)
+        kept = self._episodes.setdefault(episode, [])
+        kept.append((overlay(np.asarray(image), f"{self.label}  {which}  step {step}  success {flag}"), 1))
         if done:  # the outcome stays on screen for a second
             outcome = "success" if success is not None and success >= 1.0 else "no success"
-            self.frames.append(overlay(np.asarray(image), f"{self.label}  {which}  {outcome} after {step} steps"))
-            self.hold.append(max(1, self.fps))
+            kept.append(
+                (overlay(np.asarray(image), f"{self.label}  {which}  {outcome} after {step} steps"), max(1, self.fps))
+            )
 
     def close(self) -> Path:
-        if not self.frames:
+        frames, hold = self.frames, self.hold
+        if not frames:
             raise VideoError("no frames were rendered (zero episodes?)")
         from PIL import Image
 
@@ -90,10 +101,10 @@ class Recorder:
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.suffix.lower() == ".gif":
-            images = [Image.fromarray(f) for f in self.frames]
+            images = [Image.fromarray(f) for f in frames]
 
             def write(f):
-                durations = [h * (1000 // self.fps) for h in self.hold]
+                durations = [h * (1000 // self.fps) for h in hold]
                 images[0].save(f, format="GIF", save_all=True, append_images=images[1:], duration=durations, loop=0)
 
             atomic_write(self.path, write)
@@ -102,7 +113,7 @@ class Recorder:
 
             tmp = self.path.with_name(f".{self.path.stem}.part.mp4")  # ffmpeg picks the container by extension
             with imageio.get_writer(tmp, fps=self.fps, format="FFMPEG", macro_block_size=1) as w:
-                for f, h in zip(self.frames, self.hold):
+                for f, h in zip(frames, hold):
                     for _ in range(h):
                         w.append_data(f)
             os.replace(tmp, self.path)

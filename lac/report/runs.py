@@ -132,7 +132,8 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
             "gamma": cfg.gamma,
             "seed": cfg.seed,
             "steps_done": _steps_done(d, cfg, metrics, evals),
-            "steps_planned": cfg.steps,
+            "steps_planned": cfg.total_steps,
+            "online": _online_pair(cfg, by_step, meta),
             "success_at": {str(s): (_pct100(by_step[s]["success"]) if s in by_step else None) for s in at},
             "score": _pct100(final_score(evals)),
             "evals": [(e["step"], 100 * e["success"]) for e in evals if e.get("success") is not None],
@@ -163,13 +164,45 @@ def _recorded_config(run_dir: Path) -> Config:
 def _steps_done(run_dir: Path, cfg: Config, metrics: list[dict], evals: list[dict]) -> int:
     """The steps a run has logged; one at its planned steps counts as finished only once its summary says so
     (until then its final evaluation is still running: it counts as far as its last evaluation)."""
-    step = metrics[-1]["step"] if metrics else 0
-    if step < cfg.steps:
+    step, total = (metrics[-1]["step"] if metrics else 0), cfg.total_steps
+    if step < total:
         return step
     summary = run_dir / "summary.json"
-    if summary.exists() and json.loads(summary.read_text()).get("steps", 0) >= cfg.steps:
+    if summary.exists() and json.loads(summary.read_text()).get("steps", 0) >= total:
         return step
-    return min(cfg.steps - 1, evals[-1]["step"] if evals else 0)
+    return min(total - 1, evals[-1]["step"] if evals else 0)
+
+
+def _online_pair(cfg: Config, by_step: dict, meta: dict) -> dict | None:
+    """A fine-tuned run's success at the end of its offline steps and at its last evaluation (the FQL paper's
+    Table 4 pair); None for an offline run."""
+    if not cfg.online_steps:
+        return None
+    last = max((s for s in by_step if by_step[s].get("success") is not None), default=None)
+    before = by_step.get(cfg.steps, {}).get("success")
+    return {
+        "offline_steps": cfg.steps,
+        "online_steps": cfg.online_steps,
+        "before": _pct100(before),
+        "after": _pct100(by_step[last]["success"]) if last is not None and last > cfg.steps else None,
+        "after_step": last if last is not None and last > cfg.steps else None,
+        "from": (meta.get("finetuned_from") or {}).get("run_dir"),
+    }
+
+
+def online_markdown(rows: list[dict]) -> list[str]:
+    """The fine-tuned runs as the FQL paper's Table 4 shows them: success offline -> after the online steps."""
+    tuned = [r for r in rows if r.get("online")]
+    if not tuned:
+        return []
+    out = ["Offline -> online (success at the last offline step -> at the last evaluation online):", ""]
+    out += ["| run | seed | offline steps | online steps | offline -> online |", "| --- | --- | --- | --- | --- |"]
+    for r in tuned:
+        o = r["online"]
+        at = f" (step {o['after_step']})" if o["after"] is not None else ""
+        pair = f"{_pct(o['before'])} -> {_pct(o['after'])}{at}"
+        out.append(f"| {r['run']} | {r['seed']} | {o['offline_steps']} | {o['online_steps']} | {pair} |")
+    return [*out, ""]
 
 
 def _pct100(v):
@@ -275,6 +308,7 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
             cells.append(_pct(g["score"]))
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
+    out += online_markdown(rows)
     out.append(
         f"Critic and actor at the end of each run (mean of the last {LAST_LOGS} logs): Q and the n-step "
         "target on dataset actions, the critic's loss, the actor's mean squared distance to the dataset "

@@ -13,7 +13,7 @@ import jax
 
 from lac import __version__
 from lac.algo.agent import LAC, TrainState
-from lac.config import RESUME_SETTINGS, Config, value_support
+from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, Config, value_support
 from lac.core.atomic import atomic_write_text
 from lac.core.errors import UserError
 from lac.core.evaluate import evaluate
@@ -155,16 +155,23 @@ def train(
     book.clock(start)
     try:
         step = start
-        while step < cfg.steps:
-            chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
-            if chunk == 1:
-                state, info = update(state, sampler.sample())
-            else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
-                state, info = fused(state, sampler.sample_many(chunk))
+        while step < cfg.total_steps:
+            if step >= cfg.steps:  # online fine-tuning: one environment step, then one gradient step on both data
+                chunk = 1
+                if book.online is None and book.eval_episodes and not any(e["step"] == step for e in book.evals):
+                    book.evaluate(state, step, bar)  # the offline policy's success, the "before" of the pair
+                book.online_phase().step(state)
+                state, info = update(state, book.batches.sample())
+            else:
+                chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
+                if chunk == 1:
+                    state, info = update(state, sampler.sample())
+                else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
+                    state, info = fused(state, sampler.sample_many(chunk))
             step += chunk
             if bar is not None:
                 bar.update(chunk)
-            at_end = step == cfg.steps
+            at_end = step == cfg.total_steps
             if step % cfg.log_every == 0 or at_end:
                 book.log_metrics(
                     state, info if chunk == 1 else jax.tree_util.tree_map(lambda v: v[-1], info), step, bar
@@ -186,7 +193,7 @@ def progress_bar(cfg: Config, start: int):
         return None
     from tqdm import tqdm
 
-    return tqdm(total=cfg.steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
+    return tqdm(total=cfg.total_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
 
 
 def open_run(
@@ -206,9 +213,13 @@ def open_run(
     if cfg is None:
         raise RunDirError("train needs a config (or resume=True with a run directory)")
     settings = dict(settings or {})
-    not_free = sorted(set(settings) - set(RESUME_SETTINGS))
+    not_free = sorted(set(settings) - set(RESUME_SETTINGS) - set(ONLINE_SETTINGS))
     if not_free:
-        raise RunDirError(f"a resumed run keeps what it learns; {not_free} cannot change (only {RESUME_SETTINGS})")
+        raise RunDirError(
+            f"a resumed run keeps what it learns; {not_free} cannot change (only {RESUME_SETTINGS + ONLINE_SETTINGS})"
+        )
+    if resume:
+        check_online_settings(cfg, run_dir, settings)
     overrides = {**settings, **{k: v for k, v in (("steps", steps), ("progress", progress)) if v is not None}}
     cfg = dataclasses.replace(cfg, **overrides)
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
@@ -221,6 +232,20 @@ def open_run(
     cfg.validate()
     run_dir.mkdir(parents=True, exist_ok=True)
     return cfg, run_dir
+
+
+def check_online_settings(cfg: Config, run_dir: str | Path, settings: dict) -> None:
+    """Once a run's online steps have begun, its exploration, buffer and sampling are fixed, and its offline steps
+    can no longer grow."""
+    done = checkpoint.list_checkpoints(Path(run_dir) / "checkpoints")
+    if not done or int(done[-1].name[5:14]) <= cfg.steps:
+        return
+    changed = sorted(k for k in (*ONLINE_SETTINGS[1:], "steps") if k in settings and settings[k] != getattr(cfg, k))
+    if changed:
+        raise RunDirError(
+            f"{run_dir} is fine-tuning online past its {cfg.steps} offline steps: {changed} cannot change now "
+            f"(only --online-steps can)"
+        )
 
 
 def make_sampler(run: Run) -> NStepSampler:
@@ -262,8 +287,33 @@ class Bookkeeping:
         self.evals: list[dict] = []
         self.wall_before = 0.0
         self.host_policy = run.agent.host_policy()
+        self.batched_policy = lambda: run.agent.host_policy(batched=True)  # (eval_envs > 1)
+        self.eval_envs = [run.env] if run.env is not None else []
         self.eval_episodes = self.cfg.eval_episodes if run.env is not None else 0
         self.space = run.metadata["action_space"] or {"low": -1.0, "high": 1.0}
+        self.online, self.online_saved = None, None  # the online collector (from the first online step) and its save
+        self.batches = sampler  # what the online phase draws from (offline and online together)
+
+    def online_phase(self):
+        """The online collector (built at the first online step): its environment, buffer and batches."""
+        if self.online is None:
+            from lac.run import online
+
+            if self.run.env is None:
+                raise online.OnlineError(
+                    f"fine-tuning online needs an environment; {self.cfg.dataset} names none (give --eval-env ID)"
+                )
+            from lac.core.evaluate import make_env
+
+            data = self.run.train_data
+            buffer = online.OnlineBuffer(self.cfg.online_buffer_size, data.obs_dim, data.act_dim)
+            env = make_env(self.run.metadata["env_id"] if self.cfg.dataset is None else self.cfg.eval_env)
+            self.online = online.OnlineCollector(self.run.agent, self.cfg, env, buffer, self.space)
+            self.batches = online.MixedSampler(self.sampler, buffer, half=self.cfg.online_sampling == "half")
+            if self.online_saved is not None:
+                online.load_buffer(self.ckpt_dir, self.online_saved["buffer"], buffer)
+                self.online.set_state(self.online_saved["collector"])
+        return self.online
 
     def resume(self, state: TrainState, checkpoint_file: str | Path | None) -> tuple[TrainState, int]:
         """The state and step to continue from (the named checkpoint, else the latest; none: step 0); the logs
@@ -272,9 +322,10 @@ class Bookkeeping:
             found = _from_checkpoint(Path(checkpoint_file), self.ckpt_dir, state)
         else:
             found = checkpoint.latest(self.ckpt_dir, state)
-        start = 0
+        start, self.online_saved = 0, None
         if found is not None:
             state, extra, start, path = found
+            self.online_saved = extra.get("online")
             self.sampler.set_state(extra["sampler"])
             self.evals = extra["evals"]
             self.wall_before = extra.get("wall_seconds", 0.0)
@@ -289,6 +340,8 @@ class Bookkeeping:
         """config.json and metadata.json (with this segment in its history), and the run's one-line summary."""
         cfg, run, agent = self.cfg, self.run, self.run.agent
         run.metadata["history"] = [*before.get("history", []), training_segment(self.run_dir, start)]
+        if "finetuned_from" in before:  # (lac finetune): the offline run it continues
+            run.metadata["finetuned_from"] = before["finetuned_from"]
         atomic_write_text(self.run_dir / "config.json", cfg.to_json() + "\n")
         atomic_write_text(self.run_dir / "metadata.json", json.dumps(run.metadata, indent=2) + "\n")
         counts = run.metadata["param_counts"]
@@ -316,6 +369,7 @@ class Bookkeeping:
         rec = {
             "step": step,
             **{k: float(v) for k, v in jax.device_get(info).items()},
+            **(self.online.summary() if self.online is not None else {}),
             "steps_per_sec": (step - self.s_log) / max(now - self.t_log, 1e-9),
             "wall_seconds": self.wall_before + now - self.t0,
         }
@@ -333,9 +387,16 @@ class Bookkeeping:
         only, not on how the run got there."""
         self.check_finite(state)
         seed = self.cfg.seed * 1_000_003 + step
-        act = self.host_policy(state, seed)
+        n = min(self.cfg.eval_envs, self.eval_episodes)
+        act = (self.host_policy if n == 1 else self.batched_policy())(state, seed)
+        if n > 1 and len(self.eval_envs) < n:  # built once, kept for the run's later evaluations
+            from lac.core.evaluate import make_env
+
+            self.eval_envs += [make_env(self.run.metadata["env_id"] if self.cfg.dataset is None else self.cfg.eval_env)
+                               for _ in range(n - len(self.eval_envs))]  # fmt: skip
         low, high = self.space["low"], self.space["high"]
-        res = evaluate(lambda o: to_env_action(act(o), low, high), self.run.env, self.eval_episodes, seed=seed)
+        envs = self.run.env if n == 1 else self.eval_envs
+        res = evaluate(lambda o: to_env_action(act(o), low, high), envs, self.eval_episodes, seed=seed, envs=n)
         rec = {"step": step, **res}
         self.evals.append(rec)
         with open(self.run_dir / "eval.jsonl", "a") as f:
@@ -363,25 +424,33 @@ class Bookkeeping:
     def save(self, state: TrainState, step: int, wall: float | None = None) -> None:
         self.check_finite(state)
         wall = self.wall_before + time.time() - self.t0 if wall is None else wall
-        checkpoint.save(
-            self.ckpt_dir,
-            state,
-            step,
-            {"sampler": self.sampler.get_state(), "evals": self.evals, "wall_seconds": wall},
-            keep=self.cfg.keep_checkpoints,
-        )
+        extra = {"sampler": self.sampler.get_state(), "evals": self.evals, "wall_seconds": wall}
+        if self.online is not None:  # the buffer first, so a checkpoint never names a file not yet written
+            from lac.run import online
+
+            extra["online"] = {
+                "buffer": online.save_buffer(self.ckpt_dir, step, self.online.buffer),
+                "collector": self.online.get_state(),
+            }
+        checkpoint.save(self.ckpt_dir, state, step, extra, keep=self.cfg.keep_checkpoints)
+        if self.online is not None:
+            online.prune_buffers(self.ckpt_dir)
 
     def finish(self, state: TrainState, start: int) -> dict:
         """summary.json (the score: Appendix B's mean of the last three evaluations) and the learning curve."""
         cfg = self.cfg
-        if start >= cfg.steps and not checkpoint.list_checkpoints(self.ckpt_dir):
+        if self.online is None and self.online_saved is not None:  # a finished run resumed: its online record
+            self.online_phase()
+        if start >= cfg.total_steps and not checkpoint.list_checkpoints(self.ckpt_dir):
             self.save(state, start, self.wall_before)
         summary = {
             "run_dir": str(self.run_dir),
             "env": cfg.env,
             "preset": cfg.preset,
             "seed": cfg.seed,
-            "steps": cfg.steps,
+            "steps": cfg.total_steps,
+            **({"offline_steps": cfg.steps, "online_steps": cfg.online_steps} if cfg.online_steps else {}),
+            **(self.online.summary() if self.online is not None else {}),
             "score": final_score(self.evals),
             "return": final_return(self.evals),
             "evals": self.evals,

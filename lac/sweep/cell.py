@@ -95,6 +95,11 @@ def is_sweep_dir(path: str | os.PathLike[str]) -> bool:
     return (Path(path) / "sweep.json").exists()
 
 
+def planned_steps(config: dict) -> int:
+    """A cell's last step: its offline steps and then its online ones."""
+    return int(config["steps"]) + int(config.get("online_steps") or 0)
+
+
 def run_state(run_dir: Path, steps: int) -> str:
     """``done`` (summary at the planned steps), ``partial`` (started) or ``new``."""
     summary = run_dir / "summary.json"
@@ -202,7 +207,7 @@ def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | Non
             file=sys.stderr,
         )
         return CONFLICT_EXIT
-    state = run_state(run_dir, cfg.steps)
+    state = run_state(run_dir, cfg.total_steps)
     if state == "done":
         return 0
     os.environ["LAC_SWEEP_ID"] = ident or ""  # the run's history records which sweep trained it

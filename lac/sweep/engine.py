@@ -49,6 +49,7 @@ from lac.sweep.cell import (
     cell_conflicts,
     current_step,
     main,
+    planned_steps,
     run_state,
     sweep_id,
     thread_env,
@@ -117,7 +118,7 @@ class _View:
 
     def __init__(self, cells: list[Cell], sweep_dir: Path, progress: bool) -> None:
         self.cells, self.sweep_dir = cells, sweep_dir
-        self.total = sum(c.config["steps"] for c in cells)
+        self.total = sum(planned_steps(c.config) for c in cells)
         self.bar = None
         if progress:
             from tqdm import tqdm
@@ -136,7 +137,7 @@ class _View:
         now = time.time()
         for c in self.cells:
             run_dir = self.sweep_dir / "runs" / c.name
-            step = c.config["steps"] if state[c.name] == "done" else current_step(run_dir)
+            step = planned_steps(c.config) if state[c.name] == "done" else current_step(run_dir)
             self.seen[c.name] = max(self.seen[c.name], step)
             done_steps += self.seen[c.name]
             if state[c.name] == "running":
@@ -199,7 +200,8 @@ def run_sweep(
     ident = sweep_id(sweep_dir)
     for c in cells:  # a run of another configuration is not this cell's: its process reports the conflict
         run_dir = sweep_dir / "runs" / c.name
-        finished = run_state(run_dir, c.config["steps"]) == "done" and not cell_conflicts(run_dir, c.config, ident)
+        at_end = run_state(run_dir, planned_steps(c.config)) == "done"
+        finished = at_end and not cell_conflicts(run_dir, c.config, ident)
         state[c.name] = "done" if finished else "queued"
     skipped = [n for n, s in state.items() if s == "done"]
     log(
@@ -213,7 +215,7 @@ def run_sweep(
     def finish(name: str, rc: int) -> bool:
         """Record an attempt's end; True if the cell should be queued again."""
         run_dir = sweep_dir / "runs" / name
-        steps = next(c.config["steps"] for c in cells if c.name == name)
+        steps = next(planned_steps(c.config) for c in cells if c.name == name)
         entry = status.setdefault(name, {"attempts": 0})
         entry["attempts"] = entry.get("attempts", 0) + 1
         if rc == 0 and run_state(run_dir, steps) == "done":
