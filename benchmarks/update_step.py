@@ -7,6 +7,7 @@ layers' multiply-adds), the GFLOP/s a 256x256x256 float32 matmul reaches here, a
 
     python benchmarks/update_step.py [--steps 30] [--presets lac-s,lac-l,td3bc]
     python benchmarks/update_step.py --fused 8 --presets td3bc,lac-s     # K = 1 against K fused updates per call
+    python benchmarks/update_step.py --seeds 2 --presets td3bc,lac-s     # one seed against 2 vmapped seeds
 
 With ``--fused K`` it prints instead, per preset, the steps/s of one update per call (``updates_per_call = 1``)
 and of K updates per call (``lax.scan`` over K stacked batches, ``updates_per_call = K``), and their ratio, timed
@@ -111,6 +112,36 @@ def time_fused(preset: str, steps: int, k: int, rounds: int = 3) -> tuple[float,
     return best1, bestk
 
 
+def time_seeds(preset: str, steps: int, n: int, rounds: int = 3) -> tuple[float, float]:
+    """Steps/s of one seed's update and seed-steps/s of ``n`` seeds as one vmapped state (``lac train --seeds``),
+    best of ``rounds`` rounds taken in turn."""
+    cfg = make_config(preset, env="puzzle-3x3-play-singletask-task1-v0")
+    agent = LAC(cfg, OBS, ACT, -1800.0, 0.0)
+    rng = np.random.default_rng(0)
+    b = batch(rng, agent.family.needs_next_actions)
+    stacked_b = {key: np.stack([v] * n) for key, v in b.items()}
+    one = agent.jit_update()
+    many = jax.jit(jax.vmap(agent.update), donate_argnums=(0,))
+    s1 = agent.init(0)
+    sn = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[agent.init(i) for i in range(n)])
+    s1, _ = one(s1, b)
+    sn, _ = many(sn, stacked_b)
+    jax.block_until_ready((s1, sn))
+    best1 = bestn = 0.0
+    for _ in range(rounds):
+        t = time.perf_counter()
+        for _ in range(steps):
+            s1, _ = one(s1, b)
+        jax.block_until_ready(s1)
+        best1 = max(best1, steps / (time.perf_counter() - t))
+        t = time.perf_counter()
+        for _ in range(steps):
+            sn, _ = many(sn, stacked_b)
+        jax.block_until_ready(sn)
+        bestn = max(bestn, n * steps / (time.perf_counter() - t))
+    return best1, bestn
+
+
 def matmul_gflops(reps: int = 200) -> float:
     """GFLOP/s of 256x256x256 float32 matmuls, chained inside one jit call (no dispatch cost)."""
     a = jax.random.normal(jax.random.PRNGKey(0), (256, 256), jnp.float32) / 16
@@ -134,8 +165,15 @@ def main():
     p.add_argument("--steps", type=int, default=30)
     p.add_argument("--presets", default="lac-s,lac-l,td3bc")
     p.add_argument("--fused", type=int, default=0, metavar="K", help="time K = 1 against K updates per call")
+    p.add_argument("--seeds", type=int, default=0, metavar="N", help="time one seed against N vmapped seeds")
     args = p.parse_args()
     print(f"jax {jax.__version__} on {jax.devices()[0]}; batch {B}, obs {OBS}, act {ACT}")
+    if args.seeds:
+        print(f"{'preset':9s} {'1 seed steps/s':>15s} {f'{args.seeds} seeds seed-steps/s':>22s} {'ratio':>6s}")
+        for preset in args.presets.split(","):
+            s1, sn = time_seeds(preset, args.steps, args.seeds)
+            print(f"{preset:9s} {s1:15.2f} {sn:22.2f} {sn / s1:6.2f}")
+        return
     if args.fused:
         print(f"{'preset':9s} {'K=1 steps/s':>12s} {f'K={args.fused} steps/s':>12s} {'ratio':>6s}")
         for preset in args.presets.split(","):

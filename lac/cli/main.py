@@ -189,6 +189,13 @@ def _add_train(sub) -> None:
         metavar="FILE",
         help="with --resume: continue from this checkpoint instead of the latest (later ones are set aside)",
     )
+    p.add_argument(
+        "--seeds",
+        default=None,
+        metavar="SEEDS",
+        help="train these seeds (0-7, 0,2,5) as one vmapped state in one process, each into its own run "
+        "directory (--run-dir with {seed}; default one per seed); with --resume RUN_DIR holding {seed}: resume them",
+    )
     _config_options(p)
 
 
@@ -234,6 +241,8 @@ def _run_train(args) -> int:
     from lac.core.errors import UserError
     from lac.run.train import train
 
+    if args.seeds is not None:
+        return _run_train_seeds(args)
     if args.resume:
         if args.run_dir:
             raise UserError("--run-dir names a new run; with --resume the run is RUN_DIR itself")
@@ -250,6 +259,27 @@ def _run_train(args) -> int:
     else:
         result = f"score (mean success of the last 3 evaluations) {'n/a' if score is None else f'{100 * score:.1f}%'}"
     print(f"run {summary['run_dir']}: {summary['steps']} steps in {summary['wall_seconds']:.0f} s; {result}")
+    return 0
+
+
+def _run_train_seeds(args) -> int:
+    from lac.core.errors import UserError
+    from lac.run.seeds import parse_seeds, seed_run_dirs, train_seeds
+
+    seeds = parse_seeds(args.seeds)
+    if args.checkpoint or args.seed is not None:
+        raise UserError("--seeds names the seeds (no --seed) and resumes from each run's latest checkpoint")
+    if args.resume:
+        if "{seed}" not in args.resume:
+            raise UserError("with --seeds, --resume names the seeds' run directories with {seed}")
+        dirs = [Path(args.resume.format(seed=s)) for s in seeds]
+        summaries = train_seeds(None, seeds, dirs, resume=True, settings=resume_settings_from_args(args))
+    else:
+        cfg = config_from_args(args)
+        summaries = train_seeds(cfg, seeds, seed_run_dirs(cfg, seeds, args.run_dir))
+    for summary in summaries:
+        score = "n/a" if summary["score"] is None else f"{100 * summary['score']:.1f}%"
+        print(f"run {summary['run_dir']}: {summary['steps']} steps; score (mean success, last 3 evaluations) {score}")
     return 0
 
 
