@@ -14,6 +14,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+import threading
 import warnings
 from pathlib import Path
 
@@ -38,9 +39,49 @@ def checkpoint_path(ckpt_dir: Path, step: int) -> Path:
 
 def save(ckpt_dir: Path, state, step: int, extra: dict, keep: int = 3) -> Path:
     """Write ``state`` and ``extra`` (JSON-able) for ``step``; keep the newest ``keep`` checkpoints."""
-    ckpt_dir = Path(ckpt_dir)
+    return _write(Path(ckpt_dir), host_copy(state), step, extra, keep)
+
+
+def host_copy(state):
+    """The state's arrays copied to the host: a copy, never a view of a device buffer that a donated update may
+    overwrite while a background write still reads it."""
+    return jax.tree_util.tree_map(lambda x: np.array(x, copy=True), jax.device_get(state))
+
+
+class BackgroundSaver:
+    """Checkpoints serialised, hashed and written on a thread while training goes on: the state is copied to the
+    host on the caller's thread first, one write is in flight at a time (the next save waits for it), and an error
+    of a write is raised by the next call. The write itself is :func:`save`'s (atomic, sealed, pruned)."""
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def save(self, ckpt_dir: Path, state, step: int, extra: dict, keep: int = 3) -> None:
+        host = host_copy(state)
+        self.wait()
+
+        def run() -> None:
+            try:
+                _write(Path(ckpt_dir), host, step, extra, keep)
+            except BaseException as e:  # raised on the training thread by the next call
+                self._error = e
+
+        self._thread = threading.Thread(target=run, name=f"checkpoint-{step}", daemon=False)
+        self._thread.start()
+
+    def wait(self) -> None:
+        """Block until the write in flight (if any) is on disk; raise its error, if it had one."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+
+def _write(ckpt_dir: Path, host_state, step: int, extra: dict, keep: int) -> Path:
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    host_state = jax.device_get(state)
     payload = {
         "state": serialization.to_state_dict(host_state),
         "extra": json.dumps(extra),

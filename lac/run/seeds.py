@@ -125,4 +125,5 @@ def train_seeds(
 
         for book in books:
             _write_csv(book.run_dir / "metrics.jsonl", book.run_dir / "metrics.csv")
+            book.saver.wait()
     return [book.finish(_take(state, i), starts[0]) for i, book in enumerate(books)]

@@ -184,6 +184,7 @@ def train(
         if bar is not None:
             bar.close()
         _write_csv(run_dir / "metrics.jsonl", run_dir / "metrics.csv")
+        book.saver.wait()  # (also when training stopped: the last checkpoint reaches the disk)
     return book.finish(state, start)
 
 
@@ -291,6 +292,7 @@ class Bookkeeping:
         self.eval_envs = [run.env] if run.env is not None else []
         self.eval_episodes = self.cfg.eval_episodes if run.env is not None else 0
         self.space = run.metadata["action_space"] or {"low": -1.0, "high": 1.0}
+        self.saver = checkpoint.BackgroundSaver()  # offline checkpoints are written while training goes on
         self.online, self.online_saved = None, None  # the online collector (from the first online step) and its save
         self.batches = sampler  # what the online phase draws from (offline and online together)
 
@@ -413,6 +415,7 @@ class Bookkeeping:
     def check_finite(self, state: TrainState) -> None:
         bad = int(state.first_bad_step)
         if bad >= 0:
+            self.saver.wait()
             last = checkpoint.list_checkpoints(self.ckpt_dir)
             where = f"the last good checkpoint is {last[-1]}" if last else "no checkpoint was written yet"
             agent = self.run.agent
@@ -432,8 +435,11 @@ class Bookkeeping:
                 "buffer": online.save_buffer(self.ckpt_dir, step, self.online.buffer),
                 "collector": self.online.get_state(),
             }
-        checkpoint.save(self.ckpt_dir, state, step, extra, keep=self.cfg.keep_checkpoints)
-        if self.online is not None:
+        if self.online is None:
+            self.saver.save(self.ckpt_dir, state, step, extra, keep=self.cfg.keep_checkpoints)
+        else:  # (at once: the buffer files are pruned against the checkpoints on disk)
+            self.saver.wait()
+            checkpoint.save(self.ckpt_dir, state, step, extra, keep=self.cfg.keep_checkpoints)
             online.prune_buffers(self.ckpt_dir)
 
     def finish(self, state: TrainState, start: int) -> dict:
@@ -441,8 +447,10 @@ class Bookkeeping:
         cfg = self.cfg
         if self.online is None and self.online_saved is not None:  # a finished run resumed: its online record
             self.online_phase()
+        self.saver.wait()
         if start >= cfg.total_steps and not checkpoint.list_checkpoints(self.ckpt_dir):
             self.save(state, start, self.wall_before)
+            self.saver.wait()
         summary = {
             "run_dir": str(self.run_dir),
             "env": cfg.env,
