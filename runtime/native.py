@@ -20,6 +20,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,82 @@ def find_compiler() -> str | None:
         if path:
             return path
     return None
+
+
+def compilers() -> list[str]:
+    """The compilers a build chooses from: ``$CC`` alone when it is set, else each of gcc, clang and cc on the PATH
+    once (``cc`` is often gcc under another name)."""
+    if os.environ.get("CC"):
+        path = shutil.which(os.environ["CC"])
+        return [path] if path else []
+    found: list[str] = []
+    for name in ("gcc", "clang", "cc"):
+        path = shutil.which(name)
+        if path and os.path.realpath(path) not in {os.path.realpath(f) for f in found}:
+            found.append(path)
+    return found
+
+
+def choose_compiler(source: bytes, header: bytes, native: bool) -> tuple[str | None, dict[str, float]]:
+    """The compiler whose build of this C actor acts fastest on this CPU, and each one's microseconds per call.
+
+    With one compiler (or ``$CC``) there is nothing to choose. Otherwise each builds the actor with the backend's
+    flags and the builds are timed in turn, batch 1 through ctypes, the median of rounds taken in turn; the choice
+    is kept in the cache (per source, compilers and CPU), so it is measured once. (The same C source runs at
+    different speeds under gcc and clang, by compiler and CPU: docs/edge.md.) An actor that takes inputs beyond
+    the observation is not timed: the first compiler builds it."""
+    found = compilers()
+    if len(found) < 2:
+        return (found[0] if found else None), {}
+    ids = [_compiler_id(cc) for cc in found]
+    key = hashlib.sha256(
+        b"\0".join([source, header, "|".join(ids).encode(), cpu_fingerprint().encode(), str(native).encode()])
+    ).hexdigest()[:32]
+    memo = cache_dir() / f"choice-{key}.json"
+    try:
+        kept = json.loads(memo.read_text())
+        if kept.get("compiler") in found:
+            return kept["compiler"], kept["microseconds"]
+    except (OSError, ValueError, AttributeError):
+        pass
+    timings: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="lac-choose-") as d:
+        src = Path(d) / "policy.c"
+        src.write_bytes(source)
+        (Path(d) / header_of(source)).write_bytes(header)
+        libs: dict[str, tuple[str, ctypes.CDLL]] = {}
+        for cc, cid in zip(found, ids):
+            out = Path(d) / f"lib{len(libs)}.so"
+            flags = list(BASE_FLAGS) + (native_flags(cc) if native else [])
+            if subprocess.run([cc, *flags, str(src), "-o", str(out)], capture_output=True).returncode == 0:
+                libs[cid] = (cc, ctypes.CDLL(str(out)))
+        if not libs:
+            return found[0], {}
+        first = next(iter(libs.values()))[1]
+        first.lac_description.restype = ctypes.c_char_p
+        if len(libs) < 2 or json.loads(first.lac_description().decode()).get("c", {}).get("extra_inputs"):
+            return next(iter(libs.values()))[0], {}
+        x = np.random.default_rng(0).normal(size=first.lac_obs_dim()).astype(np.float32)
+        y = np.zeros(first.lac_act_dim(), np.float32)
+        rounds: dict[str, list[float]] = {cid: [] for cid in libs}
+        for _ in range(7):
+            for cid, (_, lib) in libs.items():
+                call, px, py = lib.lac_act, ctypes.c_void_p(x.ctypes.data), ctypes.c_void_p(y.ctypes.data)
+                t = time.perf_counter()
+                for _ in range(300):
+                    call(px, py)
+                rounds[cid].append((time.perf_counter() - t) / 300 * 1e6)
+        timings = {cid: float(np.median(r)) for cid, r in rounds.items()}
+        best = min(timings, key=timings.__getitem__)
+        chosen = libs[best][0]
+    try:
+        memo.parent.mkdir(parents=True, exist_ok=True)
+        tmp = memo.with_name(f".{memo.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"compiler": chosen, "microseconds": timings}, indent=2) + "\n")
+        os.replace(tmp, memo)
+    except OSError:
+        pass  # (an unwritable cache: measured again next time)
+    return chosen, timings
 
 
 def _compiler_id(cc: str) -> str:
@@ -128,7 +205,9 @@ def build(
             )
     else:
         header = _read(c_path.parent / header_of(source))
-    cc = cc or find_compiler()
+    timings: dict[str, float] = {}
+    if cc is None:
+        cc, timings = choose_compiler(source, header, native)
     if cc is None:
         raise BackendError(
             f"{c_path} needs a C compiler to load (none of $CC, cc, gcc, clang is on the PATH); "
@@ -180,6 +259,8 @@ def build(
                     # -march=native code runs on this CPU model only (an illegal instruction elsewhere)
                     "cpu": cpu_fingerprint() if native else None,
                     "source_verified": bool(verify),
+                    # the compilers' microseconds per call when the build chose among them (choose_compiler)
+                    "compiler_choice_us": timings or None,
                 }
             )
             side = Path(d) / "lib.so.json"
@@ -331,4 +412,14 @@ class NativeBackend(_PerThread):
         return act1
 
 
-__all__ = ["BASE_FLAGS", "NativeBackend", "build", "cache_dir", "find_compiler", "native_flags", "verify_pair"]
+__all__ = [
+    "BASE_FLAGS",
+    "NativeBackend",
+    "build",
+    "cache_dir",
+    "choose_compiler",
+    "compilers",
+    "find_compiler",
+    "native_flags",
+    "verify_pair",
+]

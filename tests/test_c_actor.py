@@ -282,6 +282,16 @@ def test_lac_load_serves_the_c_actor_like_any_artifact(c_exports, exported_runs,
     # the cache: a second load compiles nothing
     libs = sorted((tmp_path / "cache").glob("*.so"))
     assert len(libs) == 1
+    # the compiler: with gcc and clang both at hand, the faster build on this CPU, both timings in the record
+    from runtime.native import compilers
+
+    record = json.loads(libs[0].with_name(libs[0].name + ".json").read_text())
+    if len(compilers()) >= 2:
+        timed = record["compiler_choice_us"]
+        assert len(timed) >= 2 and record["compiler"] == min(timed, key=timed.get)
+        assert len(list((tmp_path / "cache").glob("choice-*.json"))) == 1
+    else:
+        assert record["compiler_choice_us"] is None
     again = lac.load(c_exports["float32"])
     assert sorted((tmp_path / "cache").glob("*.so")) == libs
     # the built library loads by itself, with its record

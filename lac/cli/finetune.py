@@ -18,7 +18,7 @@ OPTIONS = (
 
 
 def add(sub) -> None:
-    from lac.cli.main import _config_options
+    from lac.cli.train import _config_options
 
     p = sub.add_parser(
         "finetune",
