@@ -37,10 +37,14 @@ def add(sub) -> None:
 
 
 def run(args) -> int:
+    import time
+
     from lac.run.online import finetune
 
     settings = {k: getattr(args, k) for k in OPTIONS if getattr(args, k, None) is not None}
+    t = time.time()
     summary = finetune(args.run_dir, args.online_steps, args.out, settings)
+    took = time.time() - t  # (the summary's wall_seconds counts the offline run's too)
     before = next((e for e in summary["evals"] if e["step"] == summary["offline_steps"]), None)
     last = summary["evals"][-1] if summary["evals"] else None
     pair = (
@@ -51,6 +55,6 @@ def run(args) -> int:
     )
     print(
         f"run {summary['run_dir']}: {summary['online_steps']} online steps ({summary.get('online_episodes', 0)} "
-        f"episodes) in {summary['wall_seconds']:.0f} s{pair}"
+        f"episodes) in {took:.0f} s{pair}"
     )
     return 0
