@@ -121,6 +121,28 @@ def test_local_sweep_runs_every_cell_and_a_rerun_retrains_nothing(tiny_data_dir,
     assert "Table 2 shape" in text and "Table 3 shape" in text and "seed 1" in text
 
 
+def test_seeds_together_train_each_configurations_seeds_in_one_process(tiny_data_dir, tmp_path):
+    """--seeds-together: each configuration's two seeds are one vmapped process (lac train --seeds), each seed
+    its own finished run directory, the same cells done as one by one, and a rerun trains nothing."""
+    from lac.sweep.engine import seed_groups
+
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, grid="n_step = [1, 4]", seeds="[0, 1]")
+    sweep_dir = tmp_path / "sweep"
+    result = run_sweep(spec, sweep_dir, jobs=2, progress=False, log=lambda *_: None, seeds_together=True)
+    cells = load_cells(sweep_dir)
+    groups = {tuple(g) for g in seed_groups(cells).values()}
+    assert len(groups) == 2 and all(len(g) == 2 for g in groups)
+    assert sorted(result["done"]) == sorted(c.name for c in cells) and not result["failed"]
+    for c in cells:
+        run_dir = sweep_dir / "runs" / c.name
+        assert json.loads((run_dir / "summary.json").read_text())["steps"] == 30
+        assert json.loads((run_dir / "config.json").read_text())["seed"] == c.config["seed"]
+    notes = [p.read_text() for p in (sweep_dir / "logs").glob("*.log") if "trained in one process" in p.read_text()]
+    assert len(notes) == 2  # the second seed of each group points to the first one's log
+    again = run_sweep(spec, sweep_dir, progress=False, log=lambda *_: None, seeds_together=True)
+    assert sorted(again["skipped"]) == sorted(result["done"])
+
+
 def test_ray_engine(tiny_data_dir, tmp_path):
     ray = pytest.importorskip("ray")  # the dev extra installs it, so CI runs this
     spec = write_spec(tmp_path / "spec.toml", tiny_data_dir)  # 2 x 2: n_step in {1, 4} x seeds {0, 1}

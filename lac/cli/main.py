@@ -175,6 +175,12 @@ def _add_sweep(sub) -> None:
         metavar="CELL[,CELL...]",
         help="run only these cells of the spec (names as in its runs/ directory); the record keeps every cell",
     )
+    p.add_argument(
+        "--seeds-together",
+        action="store_true",
+        help="local engine: the seeds of one configuration train as one vmapped state in one process (lac train "
+        "--seeds), for a GPU; each still writes its own run directory",
+    )
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -205,6 +211,7 @@ def _run_sweep(args) -> int:
         address=args.address,
         progress=not args.no_progress,
         only=_only(args.only),
+        seeds_together=args.seeds_together,
     )
     print(f"report: lac report {sweep_dir}")
     return 1 if result["failed"] else 0

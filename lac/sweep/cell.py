@@ -220,10 +220,59 @@ def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | Non
     return 0
 
 
+def run_cells(sweep_dir: str | os.PathLike[str], names: list[str], cpus: list[int] | None = None) -> int:
+    """Several seeds of one configuration trained as one vmapped state in this process (``lac sweep
+    --seeds-together``): all new, or all resumed at one step. A group that cannot go together (a finished,
+    conflicting or missing cell among them, runs at different steps, fused updates) runs its cells one by one."""
+    from lac.config import RESUME_SETTINGS, Config
+    from lac.run.seeds import train_seeds
+
+    keep_niceness()
+    if cpus:
+        with contextlib.suppress(AttributeError, OSError):
+            os.sched_setaffinity(0, set(cpus))
+    sweep_dir = Path(sweep_dir)
+    record = read_record(sweep_dir)
+    by_name = {c["name"]: Cell(c["name"], c["config"]) for c in record["cells"]}
+    cells = [by_name.get(n) for n in names]
+    together = len(names) > 1 and all(c is not None for c in cells)
+    locks = []
+    if together:
+        for n in names:
+            (sweep_dir / "runs" / n).mkdir(parents=True, exist_ok=True)
+            locks.append(open(sweep_dir / "runs" / n / ".lock", "w"))  # noqa: SIM115 - held while they train
+            try:
+                fcntl.flock(locks[-1], fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                print(f"{sweep_dir / 'runs' / n} is being trained by another process", file=sys.stderr)
+                return BUSY_EXIT
+        dirs = [sweep_dir / "runs" / n for n in names]
+        ident = record.get("id")
+        states = {run_state(d, planned_steps(c.config)) for d, c in zip(dirs, cells)}  # type: ignore[union-attr]
+        clean = not any(cell_conflicts(d, c.config, ident) for d, c in zip(dirs, cells))  # type: ignore[union-attr]
+        if clean and states in ({"new"}, {"partial"}):
+            os.environ["LAC_SWEEP_ID"] = ident or ""
+            cfgs = [Config.from_dict(c.config) for c in cells]  # type: ignore[union-attr]
+            settings = {k: cells[0].config[k] for k in RESUME_SETTINGS if k in cells[0].config}  # type: ignore[union-attr]
+            try:
+                if states == {"new"}:
+                    train_seeds(cfgs[0], [c.seed for c in cfgs], dirs)
+                else:
+                    train_seeds(None, [c.seed for c in cfgs], dirs, resume=True, settings=settings)
+                return 0
+            except UserError as e:
+                print(f"{', '.join(names)} cannot train together ({e}); one by one instead", file=sys.stderr)
+    for lock in locks:  # (run_cell takes each run's lock itself)
+        lock.close()
+    codes = [run_cell(sweep_dir, n, cpus) for n in names]
+    return next((rc for rc in codes if rc), 0)
+
+
 def cell_command(
     sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | None = None, parent: int | None = None
 ) -> list[str]:
-    cmd = [sys.executable, "-m", "lac.sweep.cell", "_cell", str(sweep_dir), name]
+    """The per-run process (``name``: one cell, or several joined by commas, trained together by ``run_cells``)."""
+    cmd = [sys.executable, "-m", "lac.sweep.cell", "_cells" if "," in name else "_cell", str(sweep_dir), name]
     if cpus:
         cmd += ["--cpus", ",".join(map(str, cpus))]
     if parent is not None:
@@ -232,11 +281,12 @@ def cell_command(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m lac.sweep.cell _cell SWEEP_DIR NAME [--cpus 0,1] [--parent PID]`` (the per-run process)."""
+    """``python -m lac.sweep.cell _cell SWEEP_DIR NAME [--cpus 0,1] [--parent PID]`` (the per-run process;
+    ``_cells SWEEP_DIR NAME,NAME,...``: seeds of one configuration together)."""
     import argparse
 
     p = argparse.ArgumentParser(prog="python -m lac.sweep.cell")
-    p.add_argument("command", choices=["_cell"])
+    p.add_argument("command", choices=["_cell", "_cells"])
     p.add_argument("sweep_dir")
     p.add_argument("name")
     p.add_argument("--cpus", default=None)
@@ -246,6 +296,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         die_with_parent(args.parent)
     cpus = [int(x) for x in args.cpus.split(",")] if args.cpus else None
     try:
+        if args.command == "_cells":
+            return run_cells(args.sweep_dir, args.name.split(","), cpus)
         return run_cell(args.sweep_dir, args.name, cpus)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)

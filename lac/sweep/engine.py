@@ -179,11 +179,15 @@ def run_sweep(
     poll: float = 1.0,
     log: Log = print,
     only: list[str] | None = None,
+    seeds_together: bool = False,
 ) -> dict:
     """Run every unfinished cell (or the cells named in ``only``, in the spec's order); return
-    ``{"done": [...], "failed": {name: error}, "skipped": [...]}``."""
+    ``{"done": [...], "failed": {name: error}, "skipped": [...]}``. ``seeds_together`` (local engine): the seeds of
+    one configuration train as one vmapped state in one process (``lac train --seeds``)."""
     if engine not in ("local", "ray"):
         raise UserError(f"unknown engine {engine!r}; choose local or ray")
+    if seeds_together and engine != "local":
+        raise UserError("--seeds-together runs on the local engine (a Ray task trains one run)")
     sweep_dir = Path(sweep_dir)
     cells, spec = prepare(spec_path, sweep_dir)
     if only:
@@ -245,7 +249,8 @@ def run_sweep(
     try:
         if engine == "local":
             _generate_data(cells, state, view, log)
-            _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, poll)
+            groups = seed_groups(cells) if seeds_together else {c.name: [c.name] for c in cells}
+            _local(cells, sweep_dir, state, attempts, finish, view, jobs, cpus_per_run, poll, groups)
         else:
             _ray(cells, sweep_dir, state, attempts, finish, view, cpus_per_run or 1, gpus_per_run, address, poll)
     finally:
@@ -299,7 +304,11 @@ def _local(
     jobs: int | None,
     cpus_per_run: int | None,
     poll: float,
+    groups: dict[str, list[str]] | None = None,
 ) -> None:
+    """Run the queued cells ``jobs`` at a time, each process pinned to its cores; ``groups``: the cells that one
+    process trains together (each cell alone by default)."""
+    groups = groups or {c.name: [c.name] for c in cells}
     cores = _cores()
     if cpus_per_run is None:
         cpus_per_run = max(1, len(cores) // jobs) if jobs else 1
@@ -314,27 +323,34 @@ def _local(
             for name in order:
                 if not free:
                     break
-                if state[name] == "queued" and name not in running:
+                if state[name] == "queued":
+                    members = [n for n in groups[name] if state[n] == "queued"]
+                    key = ",".join(members)  # one cell, or seeds that one process trains together
                     slot = free.pop(0)
-                    attempts[name] += 1
-                    logf = open(sweep_dir / "logs" / f"{name}.log", "a")  # noqa: SIM115 - the run's, closed when it ends
+                    for n in members:
+                        attempts[n] += 1
+                        state[n] = "running"
+                        if n != members[0]:
+                            with open(sweep_dir / "logs" / f"{n}.log", "a") as note:
+                                note.write(f"trained in one process with {key} (log: {members[0]}.log)\n")
+                    logf = open(sweep_dir / "logs" / f"{members[0]}.log", "a")  # noqa: SIM115 - closed when it ends
                     env = {**os.environ, **thread_env(len(slots[slot])), "LAC_SWEEP_ENGINE": "local"}
                     proc = subprocess.Popen(
-                        cell_command(sweep_dir, name, slots[slot], parent=os.getpid()),
+                        cell_command(sweep_dir, key, slots[slot], parent=os.getpid()),
                         stdout=logf,
                         stderr=subprocess.STDOUT,
                         env=env,
                         start_new_session=True,
                     )
-                    running[name] = (proc, slot, logf)
-                    state[name] = "running"
-            for name, (proc, slot, logf) in list(running.items()):
+                    running[key] = (proc, slot, logf)
+            for key, (proc, slot, logf) in list(running.items()):
                 rc = proc.poll()
                 if rc is not None:
                     logf.close()
-                    del running[name]
+                    del running[key]
                     free.append(slot)
-                    finish(name, rc)
+                    for n in key.split(","):
+                        finish(n, rc)
             view.update(state)
             if not running and not any(s == "queued" for s in state.values()):
                 return
@@ -344,6 +360,16 @@ def _local(
             proc.kill()
             proc.wait()
             logf.close()
+
+
+def seed_groups(cells: list[Cell]) -> dict[str, list[str]]:
+    """Each cell's group: the cells whose configurations differ only in the seed, in the spec's order."""
+    by_key: dict[str, list[str]] = {}
+    for c in cells:
+        by_key.setdefault(json.dumps({k: v for k, v in c.config.items() if k != "seed"}, sort_keys=True), []).append(
+            c.name
+        )
+    return {n: names for names in by_key.values() for n in names}
 
 
 def _ray_task(sweep_dir: str, name: str, env: dict) -> int:
