@@ -174,12 +174,17 @@ def keep_niceness() -> None:
             time.sleep(0.11)
 
 
-def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | None = None) -> int:
-    """Train (or resume, or skip) one cell; the exit code of the ``_cell`` process."""
+def settle(cpus: list[int] | None) -> None:
+    """A run process's footing: its nice value carried to its autogroup, and pinned to ``cpus`` (if given)."""
     keep_niceness()
     if cpus:
         with contextlib.suppress(AttributeError, OSError):
             os.sched_setaffinity(0, set(cpus))
+
+
+def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | None = None) -> int:
+    """Train (or resume, or skip) one cell; the exit code of the ``_cell`` process."""
+    settle(cpus)
     sweep_dir = Path(sweep_dir)
     record = read_record(sweep_dir)
     cell = next((Cell(c["name"], c["config"]) for c in record["cells"] if c["name"] == name), None)
@@ -227,10 +232,7 @@ def run_cells(sweep_dir: str | os.PathLike[str], names: list[str], cpus: list[in
     from lac.config import RESUME_SETTINGS, Config
     from lac.run.seeds import train_seeds
 
-    keep_niceness()
-    if cpus:
-        with contextlib.suppress(AttributeError, OSError):
-            os.sched_setaffinity(0, set(cpus))
+    settle(cpus)
     sweep_dir = Path(sweep_dir)
     record = read_record(sweep_dir)
     by_name = {c["name"]: Cell(c["name"], c["config"]) for c in record["cells"]}
