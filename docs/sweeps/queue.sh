@@ -29,6 +29,11 @@ cfg = json.load(open(f"{run}/config.json"))
 sys.exit(0 if json.load(open(f"{run}/summary.json")).get("steps") == cfg["steps"] + cfg.get("online_steps", 0) else 1)
 PY
 }
+harvested() {  # cell $1 of prefix $2 was finished and harvested earlier, perhaps on another machine: its copy in the
+  # results repository is complete (a machine that was not kept loses its sweep directories, not docs/results/runs)
+  local cell=$1 prefix=$2
+  finished "$LAC_RESULTS_REPO/docs/results/runs/$prefix-${cell#*-task[0-9]-}"
+}
 # The order file is read again after every cell this lane trains, so a line added (or moved) while the queue runs
 # is seen at the next cell; a pass that trains nothing (every cell finished, failed here, or held by the other
 # lane) ends the lane.
@@ -42,6 +47,7 @@ while :; do
     [ -n "${settled[$cell]:-}" ] && continue
     name=$(python -P -c "import sys, tomllib; print(tomllib.load(open(sys.argv[1], 'rb'))['name'])" "docs/sweeps/$spec")
     dir="$ROOT/$name"
+    if harvested "$cell" "$prefix" && [ ! -d "$dir/runs/$cell" ]; then settled[$cell]=1; continue; fi
     if finished "$dir/runs/$cell"; then
       settled[$cell]=1
       taskset -c "$CPU" nice -n 19 bash docs/sweeps/harvest.sh "$dir" "$prefix" --zoo </dev/null
