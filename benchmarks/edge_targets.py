@@ -2,7 +2,8 @@
 
     python benchmarks/edge_targets.py [--clock-mhz 168]
 
-For LAC-S and LAC-L (float32 and int8 weights, weight blocks of 64 and 16 outputs) and, for comparison,
+For LAC-S and LAC-L (float32 in weight blocks of 64 and 16 outputs; the full int8 actor, whose dot products use the
+DSP extension's smlad) and, for comparison,
 the networks of FQL's one-step actor and of a 10-step flow actor ([512]x4 GELU MLPs over the observation
 and the action-sized noise, plus the time for the flow's velocity field), each generated from an ONNX
 graph of the shape (untrained: sizes and instruction counts depend on shape, not on the weights' values):
@@ -43,9 +44,14 @@ def reference_onnx(inputs: int, hidden: tuple) -> bytes:
 def measure(model: bytes, precision: str, block: int, work: Path) -> dict:
     from export.c_actor import generate
     from export.edge import build, parse_actions, run, sizes
+    from export.onnx_graph import read_graph
 
     work.mkdir(parents=True, exist_ok=True)
-    src, hdr, info = generate(model, "policy.h", {}, precision=precision, block=block)
+    # the int8 actor is calibrated on observations (untrained weights, normal draws: counts depend on shape)
+    graph = read_graph(model)
+    width = graph["width"][graph["inputs"][0]]
+    cal = np.random.default_rng(1).normal(size=(1024, width)).astype(np.float32) if precision == "int8" else None
+    src, hdr, info = generate(model, "policy.h", {}, precision=precision, block=block, calibration=cal)
     (work / "policy.c").write_text(src)
     (work / "policy.h").write_text(hdr)
     size = sizes(work / "policy.c", work, opt="-O3")
@@ -83,6 +89,8 @@ def main() -> None:
                 for block in (64, 16):
                     if name.startswith(("FQL", "flow")) and block == 64:
                         continue  # the comparison runs at the Cortex-M's best block
+                    if precision == "int8" and block == 64:
+                        continue  # the int8 actor has no weight blocks (one row per output channel)
                     r = measure(model, precision, block, Path(d) / f"{len(rows)}")
                     rows.append((name, precision, block, r))
                     print(
@@ -103,8 +111,9 @@ def main() -> None:
     for name, precision, block, r in rows:
         fits = r["flash"] <= FLASH and r["ram"] + r["stack"] <= RAM
         ms = r["instructions"] / (args.clock_mhz * 1e3)
+        blk = block if precision == "float32" else "-"
         print(
-            f"| {name} | {precision} | {block} | {r['params']:,} | {r['flash'] / 1024:.1f} | {r['ram']} | "
+            f"| {name} | {precision} | {blk} | {r['params']:,} | {r['flash'] / 1024:.1f} | {r['ram']} | "
             f"{r['stack']} | {'yes' if fits else 'no (flash)'} | {r['instructions']:,.0f} | "
             f"{r['instructions'] / r['macs']:.2f} | {ms:.2f} | {r['instructions'] / lac_s['instructions']:.1f}x |"
         )

@@ -8,7 +8,7 @@ temporary directory and exported to all four (latency depends on shape, not on t
 
 Rows, all on the same observation and machine, medians over blocks of calls taken in turn:
 
-- ``C loop``: ``lac_act`` called from C (the native backend's flags, no Python), float32 and int8 weights, with
+- ``C loop``: ``lac_act`` called from C (the native backend's flags, no Python), float32 and int8, with
   the native backend's compiler and then with each of gcc and clang on the PATH;
 - ``FMA throughput``: the multiply-adds of one action at this CPU's float32 FMA rate (a loop of 128 independent
   chains, the best compiler's), the arithmetic floor;
@@ -256,17 +256,25 @@ def main() -> None:
     print("| --- | --- | --- | --- |")
     rows = [
         ("C loop, float32 (median; min %.2f)" % best, med),
-        ("C loop, int8 weights (median; min %.2f)" % best8, med8),
+        ("C loop, int8 (median; min %.2f)" % best8, med8),
         ("weights streamed once from cache, in C (the memory floor)", read),
         ("FMA throughput over the multiply-adds (the arithmetic floor)", arith),
     ]
     for cc, (f32, i8) in per_cc.items():
-        rows += [(f"C loop, float32, {cc} -O3", f32), (f"C loop, int8 weights, {cc} -O3", i8)]
+        rows += [(f"C loop, float32, {cc} -O3", f32), (f"C loop, int8, {cc} -O3", i8)]
     rows += [(n, us[n]) for n in names]
     for name, v in rows:
         print(f"| {name} | {v:.2f} | {v / med:.2f}x | {v / floor:.2f}x |")
+    worst = max(f32 for f32, _ in per_cc.values())
     print(
-        f"\nPolicy.act on native vs LiteRT's act: {us['act native'] / us['act litert']:.2f}x; "
+        f"\nfloat32 C loop, slowest compiler: {worst / floor:.2f}x the floor ({worst / read:.2f}x memory, "
+        f"{worst / arith:.2f}x arithmetic); int8 against float32: "
+        + ", ".join(f"{cc} {i8 / f32:.2f}x" for cc, (f32, i8) in per_cc.items())
+        + f"; Policy.act native minus its C loop: {us['act native'] - med:+.2f} us "
+        f"(int8 {us['act native int8'] - med8:+.2f} us)"
+    )
+    print(
+        f"Policy.act on native vs LiteRT's act: {us['act native'] / us['act litert']:.2f}x; "
         f"float64 costs native {us['act native f64'] - us['act native']:+.2f} us, onnxruntime "
         f"{us['act onnxruntime f64'] - us['act onnxruntime']:+.2f} us, "
         f"litert {us['act litert f64'] - us['act litert']:+.2f} us"

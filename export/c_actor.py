@@ -19,8 +19,10 @@ The emitted C:
   (``[block][input][outputs in block]``) so that the inner loop is a contiguous multiply-add over the
   block, which compilers vectorise without reassociation; stack buffers only; no heap, no global
   mutable state, no library call (tanh is the project's own rational approximation, below).
-- int8 (``precision="int8"``): per-output-channel symmetric int8 weights (scale max|w|/127 per
-  channel), float activations; no activation calibration is needed, since activations stay float.
+- a dense layer with a single block of outputs (the action layer) runs four accumulator chains over
+  interleaved inputs, so it is not bound by one multiply-add chain's latency.
+- int8 (``precision="int8"``, with ``calibration`` observations): the full integer actor of
+  :mod:`export.c_int8` (int8 weights and activation codes, int32 dot products, requantisation between layers).
 
 The source ends with a ``lac_sha256`` comment over every byte before it; the description records the
 header's digest, so a loader verifies both files.
@@ -36,7 +38,7 @@ import numpy as np
 from export.onnx_graph import SUPPORTED_OPS, CExportError, _Op, read_graph
 from runtime.integrity import seal_c
 
-GENERATOR_VERSION = "2"  # 2: GELU and Tanh as vectorisable passes
+GENERATOR_VERSION = "3"  # 2: GELU and Tanh as vectorisable passes; 3: the full int8 actor, split action layer
 DEFAULT_BLOCK = 64  # output channels per packed block: SIMD hosts (16 suits a Cortex-M; docs/edge.md)
 
 # tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (beyond: +-1, where float tanh is 1 within 3e-8). The
@@ -159,6 +161,37 @@ def _horner(coeffs) -> str:
     return expr
 
 
+ELEMENTWISE = ("gelu", "tanh", "relu", "copy", "clip", "binary")
+
+
+def elementwise_c(op: _Op, k: int, src: str, dst: str, n: int, arrays: list) -> str:
+    """The C loop of the elementwise op ``op`` (the ``k``-th of the graph) from ``src`` to ``dst`` over ``n``
+    entries; a per-entry constant is appended to ``arrays``. GELU and tanh use the scratch row ``lac_t``."""
+    if op.kind in ("gelu", "tanh"):
+        return _elementwise_tanh(op.kind, src, dst, n)
+    if op.kind == "relu":
+        return f"    for (j = 0; j < {n}; ++j) {dst}[j] = {src}[j] > 0.0f ? {src}[j] : 0.0f;\n"
+    if op.kind == "copy":
+        return f"    for (j = 0; j < {n}; ++j) {dst}[j] = {src}[j];\n" if dst != src else ""
+    if op.kind == "clip":
+        v = f"{src}[j]"
+        expr = v
+        if np.isfinite(op.hi):
+            expr = f"({v} > {_f(op.hi)} ? {_f(op.hi)} : {v})"
+        if np.isfinite(op.lo):
+            expr = f"({v} < {_f(op.lo)} ? {_f(op.lo)} : {expr})"
+        return f"    for (j = 0; j < {n}; ++j) {dst}[j] = {expr};\n"
+    assert op.kind == "binary" and op.const is not None, op.kind
+    if op.const.ndim == 0:
+        c = _f(op.const)
+    else:
+        cname = f"C{k}"
+        arrays.append(_array("float", cname, op.const))
+        c = f"{cname}[j]"
+    expr = f"{c} {op.op} {src}[j]" if op.const_first else f"{src}[j] {op.op} {c}"
+    return f"    for (j = 0; j < {n}; ++j) {dst}[j] = {expr};\n"
+
+
 class _Buffers:
     """Stack buffers, reused once a tensor is dead; each as wide as the widest (padded) tensor."""
 
@@ -178,23 +211,59 @@ class _Buffers:
             self.free.append(self.of.pop(tensor))
 
 
-def generate(
-    model: bytes, header_name: str, description: dict, precision: str = "float32", block: int = DEFAULT_BLOCK
-) -> tuple[str, str, dict]:
-    """``(c_source, header, info)`` for the ONNX ``model``; ``info`` has the parameter and multiply-add counts.
+SPLIT = 4  # a layer of one block (the action layer) sums its inputs in this many interleaved chains
 
-    ``description`` (the artifact's metadata, JSON-able) is embedded as ``lac_description()``; the
-    header's digest and the generator's settings are added to it.
-    """
-    if precision not in ("float32", "int8"):
-        raise CExportError(f"unknown precision {precision!r}; choose float32 or int8")
-    if block < 4 or block % 4:
-        raise CExportError(f"block must be a positive multiple of 4, got {block}")
-    graph = read_graph(model)
+
+def _dense_c(src, dst, wname, bname, out, inp, n_in, n_out, blk, padded) -> str:
+    """A dense layer over packed weights: per block, ``blk`` accumulators the compiler keeps in registers. A layer of
+    a single block (few outputs, e.g. the action layer) would be one chain of ``n_in`` dependent multiply-adds per
+    output, bound by the FMA's latency: it runs ``SPLIT`` chains over interleaved inputs and adds them at the end."""
+    if padded > blk or n_in < 2 * SPLIT:
+        return f"""\
+    /* {out} = {inp}[{n_in}] x W[{n_in} x {n_out}] + b, in blocks of {blk} outputs */
+    for (o = 0; o < {padded}; o += {blk}) {{
+        float acc[{blk}];
+        const float *w = {wname} + (long)o * {n_in};
+        for (j = 0; j < {blk}; ++j) acc[j] = {bname}[o + j];
+        for (i = 0; i < {n_in}; ++i) {{
+            const float xi = {src}[i];
+            for (j = 0; j < {blk}; ++j) acc[j] += xi * w[i * {blk} + j];
+        }}
+        for (j = 0; j < {blk}; ++j) {dst}[o + j] = acc[j];
+    }}
+"""
+    whole = n_in - n_in % SPLIT
+    chains = "".join(
+        f"            for (j = 0; j < {blk}; ++j) a{c}[j] += {src}[i + {c}] * {wname}[(i + {c}) * {blk} + j];\n"
+        for c in range(SPLIT)
+    )
+    rest = (
+        f"""\
+        for (i = {whole}; i < {n_in}; ++i)
+            for (j = 0; j < {blk}; ++j) a0[j] += {src}[i] * {wname}[i * {blk} + j];
+"""
+        if whole < n_in
+        else ""
+    )
+    decl = ", ".join(f"a{c}[{blk}]" for c in range(SPLIT))
+    zero = " ".join(f"a{c}[j] = 0.0f;" for c in range(1, SPLIT))
+    total = " + ".join(f"a{c}[j]" for c in range(SPLIT))
+    return f"""\
+    /* {out} = {inp}[{n_in}] x W[{n_in} x {n_out}] + b: {blk} outputs, {SPLIT} chains over interleaved inputs */
+    {{
+        float {decl};
+        for (j = 0; j < {blk}; ++j) {{ a0[j] = {bname}[j]; {zero} }}
+        for (i = 0; i < {whole}; i += {SPLIT}) {{
+{chains}        }}
+{rest}        for (j = 0; j < {blk}; ++j) {dst}[j] = {total};
+    }}
+"""
+
+
+def _float_program(graph: dict, block: int) -> dict:
+    """The float32 actor's body: dense layers packed in blocks of ``block`` outputs, elementwise passes."""
     width, inputs, ops = graph["width"], graph["inputs"], graph["ops"]
-    obs_dim = width[inputs[0]]
     act_dim = width[graph["output"]]
-    extra = inputs[1:]
     # last use of each tensor, for buffer reuse
     last = {}
     for k, op in enumerate(ops):
@@ -231,61 +300,15 @@ def generate(
             wname, bname = f"W{k}", f"B{k}"
             params += op.weight.size + n_out
             macs += n_in * n_out
-            if precision == "int8":
-                q, scale = quantize_per_channel(op.weight)
-                packed, padded = _pack(q, blk)
-                arrays.append(_array("int8_t", wname, packed, per_line=16))
-                sc = np.zeros(padded, np.float32)
-                sc[:n_out] = scale
-                arrays.append(_array("float", f"S{k}", sc))
-            else:
-                packed, padded = _pack(op.weight, blk)
-                arrays.append(_array("float", wname, packed))
+            packed, padded = _pack(op.weight, blk)
+            arrays.append(_array("float", wname, packed))
             bp = np.zeros(padded, np.float32)
             bp[:n_out] = op.bias
             arrays.append(_array("float", bname, bp))
-            wtype = "int8_t" if precision == "int8" else "float"
-            init = "0.0f" if precision == "int8" else f"{bname}[o + j]"
-            fin = f"acc[j] * S{k}[o + j] + {bname}[o + j]" if precision == "int8" else "acc[j]"
-            term = "(float)w[i * %d + j]" % blk if precision == "int8" else "w[i * %d + j]" % blk
-            body.append(f"""\
-    /* {op.out} = {op.ins[0]}[{n_in}] x W[{n_in} x {n_out}] + b, in blocks of {blk} outputs */
-    for (o = 0; o < {padded}; o += {blk}) {{
-        float acc[{blk}];
-        const {wtype} *w = {wname} + (long)o * {n_in};
-        for (j = 0; j < {blk}; ++j) acc[j] = {init};
-        for (i = 0; i < {n_in}; ++i) {{
-            const float xi = {src}[i];
-            for (j = 0; j < {blk}; ++j) acc[j] += xi * {term};
-        }}
-        for (j = 0; j < {blk}; ++j) {dst}[o + j] = {fin};
-    }}
-""")
-        elif op.kind in ("gelu", "tanh"):
-            body.append(_elementwise_tanh(op.kind, src, dst, n))
-            scratch = True
-        elif op.kind == "relu":
-            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {src}[j] > 0.0f ? {src}[j] : 0.0f;\n")
-        elif op.kind == "copy":
-            if dst != src:
-                body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {src}[j];\n")
-        elif op.kind == "clip":
-            v = f"{src}[j]"
-            expr = v
-            if np.isfinite(op.hi):
-                expr = f"({v} > {_f(op.hi)} ? {_f(op.hi)} : {v})"
-            if np.isfinite(op.lo):
-                expr = f"({v} < {_f(op.lo)} ? {_f(op.lo)} : {expr})"
-            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {expr};\n")
-        elif op.kind == "binary":
-            if op.const.ndim == 0:
-                c = _f(op.const)
-            else:
-                cname = f"C{k}"
-                arrays.append(_array("float", cname, op.const))
-                c = f"{cname}[j]"
-            expr = f"{c} {op.op} {src}[j]" if op.const_first else f"{src}[j] {op.op} {c}"
-            body.append(f"    for (j = 0; j < {n}; ++j) {dst}[j] = {expr};\n")
+            body.append(_dense_c(src, dst, wname, bname, op.out, op.ins[0], n_in, n_out, blk, padded))
+        elif op.kind in ELEMENTWISE:
+            body.append(elementwise_c(op, k, src, dst, n, arrays))
+            scratch = scratch or op.kind in ("gelu", "tanh")
         elif op.kind == "concat":
             off = 0
             for name, s in zip(op.ins, srcs):
@@ -293,6 +316,41 @@ def generate(
                 off += width[name]
     out_ptr = ptr[graph["output"]]
     body.append(f"    for (j = 0; j < {act_dim}; ++j) action[j] = {out_ptr}[j];\n")
+    buffers = "".join(f"    float b{i}[{widest}];\n" for i in range(bufs.count))
+    if scratch:
+        buffers += f"    float lac_t[{widest}];\n"
+    return {"arrays": arrays, "body": body, "buffers": buffers, "parameters": params, "multiply_adds": macs}
+
+
+def generate(
+    model: bytes,
+    header_name: str,
+    description: dict,
+    precision: str = "float32",
+    block: int = DEFAULT_BLOCK,
+    calibration: np.ndarray | None = None,
+) -> tuple[str, str, dict]:
+    """``(c_source, header, info)`` for the ONNX ``model``; ``info`` has the parameter and multiply-add counts.
+
+    ``description`` (the artifact's metadata, JSON-able) is embedded as ``lac_description()``; the
+    header's digest and the generator's settings are added to it.
+    """
+    if precision not in ("float32", "int8"):
+        raise CExportError(f"unknown precision {precision!r}; choose float32 or int8")
+    if block < 4 or block % 4:
+        raise CExportError(f"block must be a positive multiple of 4, got {block}")
+    graph = read_graph(model)
+    width, inputs = graph["width"], graph["inputs"]
+    obs_dim = width[inputs[0]]
+    act_dim = width[graph["output"]]
+    extra = inputs[1:]
+    if precision == "int8":
+        from export.c_int8 import program  # the full int8 path
+
+        prog = program(graph, calibration)
+    else:
+        prog = _float_program(graph, block)
+    arrays, body, params, macs = prog["arrays"], prog["body"], prog["parameters"], prog["multiply_adds"]
     guard = "LAC_POLICY_H"
     extra_args = "".join(f", const float *in{k + 1}" for k in range(len(extra)))
     extra_batch = "".join(f", const float *in{k + 1}" for k in range(len(extra)))
@@ -309,6 +367,7 @@ def generate(
         "header": header_name,
         "extra_inputs": {name: width[name] for name in extra},
         "tanh": {"clamp": TANH_CLAMP, "max_abs_error": TANH_MAX_ABS_ERROR},
+        **({"int8": prog["int8"]} if "int8" in prog else {}),
     }
     space = lambda s: json.dumps(s, separators=(",", ":"))  # noqa: E731
     header = f"""\
@@ -353,10 +412,8 @@ int lac_act_dim(void);
 """
     desc["c"]["header_sha256"] = hashlib.sha256(header.encode()).hexdigest()
     description_text = json.dumps(desc, sort_keys=True, default=_json_default)
-    buffers = "".join(f"    float b{i}[{widest}];\n" for i in range(bufs.count))
-    if scratch:
-        buffers += f"    float lac_t[{widest}];\n"
-    prelude = _PRELUDE % {
+    buffers = prog["buffers"]
+    prelude = prog.get("prelude", "") + _PRELUDE % {
         "clamp": TANH_CLAMP,
         "clampf": _f(TANH_CLAMP),
         "err": f"{TANH_MAX_ABS_ERROR:g}",

@@ -35,7 +35,8 @@ def default_c_path(base: Path, quantize: str | None) -> Path:
 
 
 def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity_n: int):
-    """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir)``."""
+    """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir, calibration)``; from
+    an ``.onnx`` file the parity set and calibration take the dataset of its env when it is on this machine."""
     from export.artifact import _actor_fn, export_policy
     from export.parity import parity_observations as draw
     from runtime.backends import BackendError, OnnxBackend
@@ -55,8 +56,10 @@ def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity
             )
         low = np.asarray(meta["observation_space"]["low"], float)
         high = np.asarray(meta["observation_space"]["high"], float)
-        obs, how = draw(None, low, high, n=parity_n)
-        return source.read_bytes(), meta, engine.run, obs, how, f"onnxruntime on {source.name}", None
+        dataset_obs = _local_dataset_obs(meta.get("dataset"))
+        obs, how = draw(dataset_obs, low, high, n=parity_n)
+        calibration = _int8_calibration(dataset_obs, low, high)
+        return source.read_bytes(), meta, engine.run, obs, how, f"onnxruntime on {source.name}", None, calibration
     import jax
 
     from lac.data.loading import DatasetError
@@ -76,7 +79,33 @@ def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity
     low = np.asarray(meta["observation_space"]["low"], float)
     high = np.asarray(meta["observation_space"]["high"], float)
     obs, how = parity_observations(dataset_obs, low, high, n=parity_n)
-    return model, meta, (lambda x: np.asarray(reference(x))), obs, how, "jax", source
+    calibration = _int8_calibration(dataset_obs, low, high)
+    return model, meta, (lambda x: np.asarray(reference(x))), obs, how, "jax", source, calibration
+
+
+def _local_dataset_obs(dataset: str | None) -> np.ndarray | None:
+    """The observations of the artifact's training dataset if it is on this machine (nothing is generated)."""
+    if not dataset:
+        return None
+    from lac.core.errors import UserError
+    from lac.data.loading import DatasetError, load_singletask
+
+    try:
+        _, train, _ = load_singletask(dataset, make_env=False, with_val=False, progress=False)
+    except (DatasetError, UserError, ValueError, OSError):  # not here, or not a name this machine can load
+        return None
+    return train.observations
+
+
+def _int8_calibration(dataset_obs: np.ndarray | None, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """The int8 C actor's calibration: 1,024 dataset observations (another draw than the parity set's), the states a
+    deployed policy meets; without a dataset, the parity set's distribution (in-box random observations)."""
+    from export.artifact import calibration_observations
+
+    if dataset_obs is not None and len(dataset_obs):
+        rng = np.random.default_rng(1)
+        return np.asarray(dataset_obs[rng.integers(0, len(dataset_obs), 1024)], np.float32)
+    return calibration_observations(None, low, high)[0]
 
 
 def export_c(
@@ -111,7 +140,7 @@ def export_c(
             "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
             "or clang; $CC): e.g. apt-get install gcc"
         )
-    model, meta, reference, obs, how, ref_name, run_dir = _source(source, checkpoint_file, opset, parity_n)
+    model, meta, reference, obs, how, ref_name, run_dir, calibration = _source(source, checkpoint_file, opset, parity_n)
     if meta.get("noise"):
         raise CExportError(
             f"{meta.get('family')} artifacts take noise as a second input; the C export converts "
@@ -135,7 +164,8 @@ def export_c(
         def compile_and_run(precision: str, figures: dict | None):
             """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""
             d = dict(desc, precision=precision, **(figures or {}))
-            src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block)
+            cal = calibration if precision == "int8" else None
+            src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block, calibration=cal)
             tmp = work / str(len(builds))
             tmp.mkdir()
             (tmp / c_path.name).write_text(src)
@@ -163,8 +193,10 @@ def export_c(
             )
             quantization = {
                 "scheme": "int8",
-                "recipe": "per-output-channel symmetric int8 weights (max|w|/127), float32 activations and "
-                "accumulation",
+                "recipe": "int8 weights per output channel, 7-bit activation codes (per feature at the input, "
+                "per tensor after), int32 accumulation and fixed-point requantisation, float at the input and "
+                "after the last layer; calibrated on 1,024 dataset observations (in-box random ones without a "
+                "dataset)",
                 "float_parity": parity,
                 "action_error": error,
                 "gate": gate,

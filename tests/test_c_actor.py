@@ -161,7 +161,7 @@ def test_the_c_export_of_a_run_passes_its_gate_and_compiles_clean(c_exports, tmp
     c_path = c_exports[precision]
     meta = c_exports["meta"][precision]
     assert meta["parity"]["reference"] == "jax"
-    assert meta["parity"]["max_abs"] <= (1e-5 if precision == "float32" else 0.3)
+    assert meta["parity"]["max_abs"] <= (1e-5 if precision == "float32" else 0.5)
     assert meta["artifact"] == "c" and meta["c"]["generator_version"] == c_actor.GENERATOR_VERSION
     header = c_path.with_suffix(".h").read_text()
     for needle in (
@@ -212,8 +212,8 @@ def test_the_c_export_from_an_onnx_file_and_a_wrong_one_is_refused(exported_runs
     assert meta["parity"]["reference"].startswith("onnxruntime") and meta["parity"]["max_abs"] <= 1e-5
     real = c_export.generate
 
-    def perturbed(model, header, desc, precision="float32", block=64):
-        src, hdr, info = real(model, header, desc, precision=precision, block=block)
+    def perturbed(model, header, desc, precision="float32", block=64, calibration=None):
+        src, hdr, info = real(model, header, desc, precision=precision, block=block, calibration=calibration)
         body = src[: src.rindex("/* lac_sha256: ")]
         wrong = body.replace("[j] = 0.5f * ", "[j] = 0.5001f * ")  # GELU's last pass: 0.5 x (1 + tanh(...))
         assert wrong != body, "the GELU pass was not found to perturb"
@@ -231,8 +231,98 @@ def test_the_int8_c_actor_records_its_error_and_gate(c_exports):
     q = meta["quantization"]
     assert meta["precision"] == "int8" and q["gate"]["episodes"] == 1
     assert q["gate"]["success_drop"] <= q["gate"]["max_success_drop"]
-    assert 0.0 < q["action_error"]["max_abs"] < 0.3 and q["float_parity"]["max_abs"] <= 1e-5
+    assert 0.0 < q["action_error"]["max_abs"] < 0.5 and q["float_parity"]["max_abs"] <= 1e-5
+    assert q["action_error"]["batch_64"]["mean_abs"] < 0.05
     assert c_exports["int8"].stat().st_size < 0.5 * c_exports["float32"].stat().st_size
+    layers = meta["c"]["int8"]["layers"]
+    assert [tuple(la["shape"]) for la in layers] == [(55, 256), (256, 256), (256, 5)]
+
+
+def _chain_model(rng, sizes=(9, 24, 16, 3), prefix=True):
+    """dense/GELU/dense/Relu.../dense/Tanh/Clip with an observation map in front: the int8 path's graph shape."""
+    from onnx import helper
+
+    nodes, inits, x = [], {}, "x"
+    if prefix:
+        inits.update(C=rng.normal(size=sizes[0]), D=rng.uniform(0.5, 2.0, size=sizes[0]))
+        nodes += [helper.make_node("Sub", ["x", "C"], ["xc"]), helper.make_node("Div", ["xc", "D"], ["xn"])]
+        x = "xn"
+    for k in range(len(sizes) - 1):
+        inits[f"W{k}"] = rng.normal(size=(sizes[k], sizes[k + 1])) / sizes[k] ** 0.5
+        inits[f"B{k}"] = rng.normal(size=sizes[k + 1]) * 0.1
+        nodes.append(helper.make_node("Gemm", [x, f"W{k}", f"B{k}"], [f"h{k}"]))
+        x = f"h{k}"
+        if k < len(sizes) - 2:
+            act = helper.make_node("Gelu", [x], [f"g{k}"], approximate="tanh") if k % 2 == 0 else None
+            act = act or helper.make_node("Relu", [x], [f"g{k}"])
+            nodes.append(act)
+            x = f"g{k}"
+    inits.update(lo=-0.9, hi=0.9)
+    nodes += [helper.make_node("Tanh", [x], ["t"]), helper.make_node("Clip", ["t", "lo", "hi"], ["y"])]
+    return _graph(nodes, [("x", sizes[0])], [("y", sizes[-1])], inits)
+
+
+@pytest.mark.parametrize("cc", ["gcc", "clang"])
+@pytest.mark.parametrize("flags", [("-O2",), ("-O3", "-march=native")])
+def test_the_int8_c_actor_computes_exactly_the_integers_of_its_numpy_emulation(tmp_path, cc, flags):
+    """Its integer dot products, requantisation and tables are the emulation's to the bit, with the portable loop
+    (-O2, no -march) and with the host's SIMD path (AVX2 here); only tanh's float approximation differs."""
+    import ctypes
+
+    from export import c_int8
+    from export.onnx_graph import read_graph
+
+    rng = np.random.default_rng(3)
+    model = _chain_model(rng)
+    cal = rng.normal(size=(512, 9)).astype(np.float32) * 2
+    src, hdr, info = generate(model, "q.h", {}, precision="int8", calibration=cal)
+    assert info["multiply_adds"] == 9 * 24 + 24 * 16 + 16 * 3
+    (tmp_path / "q.c").write_text(src)
+    (tmp_path / "q.h").write_text(hdr)
+    lib = tmp_path / "q.so"
+    subprocess.run([cc, "-std=c99", "-shared", "-fPIC", *flags, str(tmp_path / "q.c"), "-o", str(lib)], check=True)
+    dll = ctypes.CDLL(str(lib))
+    dll.lac_act_batch.restype = ctypes.c_long
+    x = rng.normal(size=(400, 9)).astype(np.float32) * 2.5  # some beyond the calibrated range: codes saturate
+    y = np.empty((400, 3), np.float32)
+    refused = dll.lac_act_batch(ctypes.c_void_p(x.ctypes.data), ctypes.c_void_p(y.ctypes.data), ctypes.c_long(400))
+    plan = c_int8.plan(read_graph(model), cal)
+    emulated = c_int8.emulate(plan, x)
+    assert refused == 0
+    # one code of the last layer moves an action by ~1e-2; tanh's approximation by < 5e-7
+    assert np.abs(y - emulated).max() <= 2e-6
+    # and the quantised actor is near the float graph it came from
+    import onnxruntime as ort
+
+    ref = ort.InferenceSession(model, providers=["CPUExecutionProvider"]).run(["y"], {"x": x})[0]
+    assert 0.0 < np.abs(y - ref).mean() < 0.03
+
+
+def test_the_int8_c_actor_refuses_what_is_not_a_chain_of_layers():
+    from onnx import helper
+
+    rng = np.random.default_rng(0)
+    inits = {"W": rng.normal(size=(7, 4)), "B": rng.normal(size=4)}
+    nodes = [helper.make_node("Concat", ["x", "z"], ["c"], axis=1), helper.make_node("Gemm", ["c", "W", "B"], ["y"])]
+    two_inputs = _graph(nodes, [("x", 4), ("z", 3)], [("y", 4)], inits)
+    cal = rng.normal(size=(64, 4)).astype(np.float32)
+    with pytest.raises(CExportError, match="int8 C actor takes one input"):
+        generate(two_inputs, "g.h", {}, precision="int8", calibration=cal)
+    with pytest.raises(CExportError, match="calibrated on observations"):
+        generate(_chain_model(rng), "g.h", {}, precision="int8")
+    per_channel = _graph(
+        [
+            helper.make_node("Gemm", ["x", "W1", "B1"], ["h"]),
+            helper.make_node("Mul", ["h", "S"], ["hs"]),
+            helper.make_node("Gemm", ["hs", "W2", "B2"], ["y"]),
+        ],
+        [("x", 4)],
+        [("y", 2)],
+        {"W1": rng.normal(size=(4, 6)), "B1": np.zeros(6), "S": rng.normal(size=6), "W2": rng.normal(size=(6, 2)),
+         "B2": np.zeros(2)},
+    )  # fmt: skip
+    with pytest.raises(CExportError, match="one per channel"):
+        generate(per_channel, "g.h", {}, precision="int8", calibration=cal)
 
 
 @pytest.mark.parametrize("target", ["host", "aarch64", "cortex-m4"])
@@ -256,6 +346,22 @@ def test_the_c_actor_runs_on_each_target_and_matches_jax(c_exports, tmp_path, ta
         # the actor's 81K multiply-adds take 1-12 instructions each (loads, conversions, loop overhead)
         assert 80_000 < extra["instructions"] < 1_000_000, extra
         assert extra["instructions_per_tick"] == pytest.approx(40.0, rel=0.05)  # 1 ns/instruction, 25 MHz SysTick
+
+
+@pytest.mark.parametrize("target", ["aarch64", "cortex-m4"])
+def test_the_int8_c_actor_computes_the_same_actions_on_each_target(c_exports, tmp_path, monkeypatch, target):
+    """The integers are the same on every target (the Cortex-M4's smlad, the host's AVX2, aarch64's loop), so the
+    actions agree to float rounding after the last layer; on the Cortex-M4 int8 takes fewer instructions."""
+    need = missing(target)
+    assert not need, f"the {target} target needs: apt-get install {' '.join(need)}"
+    monkeypatch.setenv("LAC_NATIVE_CACHE", str(tmp_path / "cache"))
+    obs = np.random.default_rng(6).normal(size=(16, 55)).astype(np.float32)
+    host = lac.load(c_exports["int8"]).act(obs)
+    codes, actions, extra = parse_actions(run(target, build(target, c_exports["int8"], obs, tmp_path)), 5)
+    assert (codes == 0).all() and np.abs(actions - host).max() <= 2e-6
+    if target == "cortex-m4":
+        _, _, f_extra = parse_actions(run(target, build(target, c_exports["float32"], obs, tmp_path / "f")), 5)
+        assert extra["instructions"] < 0.8 * f_extra["instructions"], (extra, f_extra)
 
 
 def test_the_cortex_m4_sizes_of_lac_s_fit_an_stm32f405(c_exports, tmp_path):
