@@ -215,7 +215,7 @@ def calibration_observations(dataset_obs, low: np.ndarray, high: np.ndarray) -> 
     return parity_observations(dataset_obs, low, high, n=1024, seed=1)
 
 
-def _success_gate(
+def success_gate(
     float_run: Callable, int8_run: Callable, env_id: str, episodes: int, seed: int, max_drop: float, progress: bool
 ) -> dict:
     """Success of the float and the int8 artifact over the same ``episodes`` seeded episodes."""
@@ -338,7 +338,7 @@ def export_policy(
         convert_s += time.time() - t0
         error = measure(ref, runner, obs)
         error.update(source=source)
-        gate = _success_gate(
+        gate = success_gate(
             float_runner, runner, meta_run["env_id"], gate_episodes, gate_seed, max_success_drop, progress
         )
         quantization = {

@@ -127,7 +127,7 @@ def export_c(
     Refused (nothing written) past ``tolerance`` (1e-5) against the reference for float32, or past
     ``max_success_drop`` of success against the float C actor over ``gate_episodes`` for int8.
     """
-    from export.artifact import ExportError, ParityError, QuantizationGateError, _success_gate
+    from export.artifact import ExportError, ParityError, QuantizationGateError, success_gate
     from runtime.native import NativeBackend, build, find_compiler
 
     if quantize not in (None, "int8"):
@@ -188,7 +188,7 @@ def export_c(
             _, _, int8_c = compile_and_run("int8", None)
             error = measure(reference, int8_c.run, obs)
             error.update(source=how, reference=ref_name)
-            gate = _success_gate(
+            gate = success_gate(
                 float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop, progress
             )
             quantization = {
