@@ -247,8 +247,9 @@ def run_export_c(args) -> int:
     )
     c, par = meta["c"], meta["parity"]
     header = Path(meta["c_files"]["header"])
+    kind = "int8 weights and activations" if meta["precision"] == "int8" else f"{meta['precision']} weights"
     print(
-        f"wrote {path} ({path.stat().st_size / 1024:.1f} KiB) and {header} ({meta['precision']} weights; "
+        f"wrote {path} ({path.stat().st_size / 1024:.1f} KiB) and {header} ({kind}; "
         f"{c['parameters']} parameters, {c['multiply_adds']} multiply-adds per action; step "
         f"{meta['training_step']}, {meta['env_id']})"
     )
