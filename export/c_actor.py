@@ -333,7 +333,8 @@ def generate(
     """``(c_source, header, info)`` for the ONNX ``model``; ``info`` has the parameter and multiply-add counts.
 
     ``description`` (the artifact's metadata, JSON-able) is embedded as ``lac_description()``; the
-    header's digest and the generator's settings are added to it.
+    header's digest and the generator's settings are added to it. ``precision="int8"`` builds the integer actor
+    of :mod:`export.c_int8`, whose ranges come from ``calibration`` (observations, rows of the graph's input).
     """
     if precision not in ("float32", "int8"):
         raise CExportError(f"unknown precision {precision!r}; choose float32 or int8")
