@@ -17,7 +17,8 @@ Rows, all on the same observation and machine, medians over blocks of calls take
 - ``native: ...`` / ``onnxruntime: ...`` / ``litert: ...``: each engine's call with no checks, as ``lac bench
   latency`` times it (``runtime.latency``'s runners; ONNX Runtime's is the public ``session.run``, slower
   than the IO binding ``Policy.act`` uses);
-- ``act ...``: ``Policy.act`` with every input check, on each backend.
+- ``act ...``: ``Policy.act`` with every input check, on each backend; ``(alone)``: the native backend's calls
+  interleaved only with each other, so no other engine evicts the actor's weights between blocks.
 """
 
 import argparse
@@ -242,6 +243,16 @@ def main() -> None:
         lambda: lite.act(x64),
     ]
     us = dict(zip(names, interleaved(calls, args.iters)))
+    # the native backend's calls by themselves (no other engine between blocks to evict the weights): the Python
+    # work around one lac_act call, against the C loop's call alone
+    alone = dict(
+        zip(
+            ["act native (alone)", "act native int8 (alone)", "native: lac_act through ctypes (alone)"],
+            interleaved([lambda: native.act(x), lambda: native8.act(x), raw_native], args.iters),
+        )
+    )
+    us.update(alone)
+    names += list(alone)
     m = machine_info()
     print(
         f"\n{m['cpu']} ({m['cores']} cores), batch 1, one thread; LAC-S ({params} parameters, "
@@ -271,7 +282,8 @@ def main() -> None:
         f"{worst / arith:.2f}x arithmetic); int8 against float32: "
         + ", ".join(f"{cc} {i8 / f32:.2f}x" for cc, (f32, i8) in per_cc.items())
         + f"; Policy.act native minus its C loop: {us['act native'] - med:+.2f} us "
-        f"(int8 {us['act native int8'] - med8:+.2f} us)"
+        f"(int8 {us['act native int8'] - med8:+.2f} us), timed alone {us['act native (alone)'] - med:+.2f} us "
+        f"(int8 {us['act native int8 (alone)'] - med8:+.2f} us)"
     )
     print(
         f"Policy.act on native vs LiteRT's act: {us['act native'] / us['act litert']:.2f}x; "
