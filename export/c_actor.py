@@ -97,14 +97,6 @@ def _pack(w: np.ndarray, blk: int) -> tuple[np.ndarray, int]:
     return wp.reshape(n_in, padded // blk, blk).transpose(1, 0, 2).copy(), padded
 
 
-def quantize_per_channel(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Symmetric int8 per output channel: ``w ~ q * scale``, ``scale = max|w[:, j]| / 127``."""
-    amax = np.abs(w).max(axis=0).astype(np.float32)
-    scale = np.where(amax > 0, amax / np.float32(127.0), np.float32(1.0)).astype(np.float32)
-    q = np.clip(np.rint(w / scale), -127, 127).astype(np.int8)
-    return q, scale
-
-
 _PRELUDE = """\
 typedef union { float f; uint32_t u; } lac_bits;
 
@@ -514,6 +506,5 @@ __all__ = [
     "TANH_MAX_ABS_ERROR",
     "CExportError",
     "generate",
-    "quantize_per_channel",
     "read_graph",
 ]

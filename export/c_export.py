@@ -34,9 +34,10 @@ def default_c_path(base: Path, quantize: str | None) -> Path:
     return Path(base) / (f"policy.{quantize}.c" if quantize else "policy.c")
 
 
-def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity_n: int):
-    """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir, calibration)``; from
-    an ``.onnx`` file the parity set and calibration take the dataset of its env when it is on this machine."""
+def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity_n: int, int8: bool = False):
+    """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir, calibration)``; for
+    ``int8`` from an ``.onnx`` file, the parity set and calibration take its dataset when it is on this machine
+    (loaded for int8 only: a float32 export's parity set needs no data)."""
     from export.artifact import _actor_fn, export_policy
     from export.parity import parity_observations as draw
     from runtime.backends import BackendError, OnnxBackend
@@ -56,7 +57,7 @@ def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity
             )
         low = np.asarray(meta["observation_space"]["low"], float)
         high = np.asarray(meta["observation_space"]["high"], float)
-        dataset_obs = _local_dataset_obs(meta.get("dataset"))
+        dataset_obs = _local_dataset_obs(meta.get("dataset")) if int8 else None
         obs, how = draw(dataset_obs, low, high, n=parity_n)
         calibration = _int8_calibration(dataset_obs, low, high)
         return source.read_bytes(), meta, engine.run, obs, how, f"onnxruntime on {source.name}", None, calibration
@@ -140,7 +141,9 @@ def export_c(
             "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
             "or clang; $CC): e.g. apt-get install gcc"
         )
-    model, meta, reference, obs, how, ref_name, run_dir, calibration = _source(source, checkpoint_file, opset, parity_n)
+    model, meta, reference, obs, how, ref_name, run_dir, calibration = _source(
+        source, checkpoint_file, opset, parity_n, int8=quantize == "int8"
+    )
     if meta.get("noise"):
         raise CExportError(
             f"{meta.get('family')} artifacts take noise as a second input; the C export converts "

@@ -424,7 +424,6 @@ def program(graph: dict, calibration: np.ndarray | None) -> dict:
         "multiply_adds": macs,
         "prelude": _PRELUDE,
         "int8": figures,
-        "plan": p,
     }
 
 
