@@ -129,7 +129,7 @@ def export_c(
     ``max_success_drop`` of success against the float C actor over ``gate_episodes`` for int8.
     """
     from export.artifact import ExportError, ParityError, QuantizationGateError, success_gate
-    from runtime.native import NativeBackend, build, find_compiler
+    from runtime.native import NativeBackend, build, choose_compiler, find_compiler
 
     if quantize not in (None, "int8"):
         raise ExportError(f"unknown quantization {quantize!r}; choose int8 (or none for float32)")
@@ -163,6 +163,8 @@ def export_c(
         work = Path(work_dir)
 
         builds: list[Path] = []
+        compiler: dict[str, str | None] = {}  # per precision, the compiler its gated build used (gcc and clang
+        # round differently in the last bit, so the check below compares builds by one compiler)
 
         def compile_and_run(precision: str, figures: dict | None):
             """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""
@@ -173,7 +175,9 @@ def export_c(
             tmp.mkdir()
             (tmp / c_path.name).write_text(src)
             (tmp / h_path.name).write_text(hdr)
-            lib = build(tmp / c_path.name, out=tmp / "policy.so")
+            if precision not in compiler:  # timed once per precision: the final build must use the gated one's
+                compiler[precision] = choose_compiler(src.encode(), hdr.encode(), True)[0]
+            lib = build(tmp / c_path.name, out=tmp / "policy.so", cc=compiler[precision])
             builds.append(lib)
             return src, hdr, NativeBackend(lib, source=str(tmp / c_path.name))
 

@@ -8,6 +8,7 @@ import json
 import shutil
 import subprocess
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -506,3 +507,32 @@ def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "success" in r.stdout
+
+
+def test_the_c_export_builds_its_final_file_with_the_compiler_that_gated_it(exported_runs, tmp_path, monkeypatch):
+    # gcc and clang may round an actor's sums differently in the last bit, and the compiler chosen by timing can
+    # change between two builds of the same actor: the final build must use the compiler of the build it gated.
+    import runtime.native as native
+    from export import c_export
+
+    found = native.compilers()
+    if len(found) < 2:
+        found = found * 2  # one compiler: the alternation below still shows one choice per precision
+    calls = {"choose": 0}
+    used: list[tuple[str, str]] = []
+    real_build = native.build
+
+    def alternate(source, header, is_native):
+        calls["choose"] += 1
+        return found[calls["choose"] % 2], {}
+
+    def recording_build(c_path, out=None, cc=None, **kw):
+        text = Path(c_path).read_text()
+        used.append(("int8" if "lac_dots" in text else "float32", cc))
+        return real_build(c_path, out=out, cc=cc, **kw)
+
+    monkeypatch.setattr(native, "choose_compiler", alternate)
+    monkeypatch.setattr(native, "build", recording_build)
+    _, meta = c_export.export_c(exported_runs["lac-s"]["onnx"], out=tmp_path / "p.c")
+    assert [p for p, _ in used] == ["float32", "float32"] and calls["choose"] == 1
+    assert used[0][1] == used[1][1] and used[0][1] in found
