@@ -65,7 +65,10 @@ int main(void) {
     }
     qsort(t, %(rounds)d, sizeof t[0], cmp);
     qsort(r, %(rounds)d, sizeof r[0], cmp);
-    printf("%%.4f %%.4f %%.4f %%g\n", t[%(rounds)d / 2] * 1e6, t[0] * 1e6, r[%(rounds)d / 2] * 1e6, (double)acc[5]);
+    /* every accumulator is printed: with one of them, the compiler drops the loads the others need (a pass that
+     * reads an eighth of the weights) */
+    for (k = 1; k < 64; ++k) acc[0] += acc[k];
+    printf("%%.4f %%.4f %%.4f %%g\n", t[%(rounds)d / 2] * 1e6, t[0] * 1e6, r[%(rounds)d / 2] * 1e6, (double)acc[0]);
     return 0;
 }
 """
@@ -260,7 +263,8 @@ def main() -> None:
     )
     floor = max(read, arith)
     print(
-        f"floors: memory {read:.2f} us (every weight read once, from cache); arithmetic {arith:.2f} us ({macs} "
+        f"floors: memory {read:.2f} us (every weight read once from the cache that holds them between calls, "
+        f"{4 * params / read / 1e3:.0f} GB/s); arithmetic {arith:.2f} us ({macs} "
         f"multiply-adds at {gmacs:.1f} GMAC/s, the best FMA loop here); the higher is the floor\n"
     )
     print("| path | us per action | vs C loop (float32) | vs the floor |")

@@ -71,6 +71,8 @@ class Engine(Protocol):
 
     def act1(self, obs: np.ndarray, *noise: np.ndarray) -> np.ndarray | None: ...
 
+    def thread_act1(self) -> Callable[..., np.ndarray | None]: ...
+
 
 class _PerThread:
     """Batch-1 call paths kept per thread (a binding or an interpreter is never shared between threads).
@@ -88,11 +90,15 @@ class _PerThread:
         self._tls = threading.local()
 
     def act1(self, obs: np.ndarray, *noise: np.ndarray) -> np.ndarray | None:
+        return self.thread_act1()(obs, *noise)
+
+    def thread_act1(self) -> Act1:
+        """The calling thread's batch-1 path (its own bound buffers), made on the thread's first call."""
         try:
-            f = self._tls.act1
+            return self._tls.act1
         except AttributeError:
             f = self._tls.act1 = self._make_act1()
-        return f(obs, *noise)
+            return f
 
     def _make_act1(self) -> Act1:
         """This thread's batch-1 call path (made on its first call)."""

@@ -6,12 +6,15 @@ once into a cache (``$LAC_NATIVE_CACHE``, default ``~/.cache/lac/native``; the k
 compiler and its flags), and serves the library. A library from that cache, or one built elsewhere by
 :func:`build`, loads directly (``lac.load("policy.so")``) with the JSON record beside it, which holds its
 digest. The C function keeps no state, so the library is shared by every thread; each thread has its own
-input and output rows, and ctypes releases the GIL for the call.
+input and output rows, and the GIL is released for the call. One observation goes through the fastcall
+extension (``runtime.fastcall``: the observation's buffer straight to ``lac_act``, one C call) where it builds,
+else through ctypes (a copy into a bound row, the call, a copy out); batches always through ctypes.
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import json
 import os
@@ -22,10 +25,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
 
+from runtime import fastcall
 from runtime.backends import Act1, BackendError, _PerThread, _read, sidecar_path
 from runtime.integrity import IntegrityError, c_digest_state, json_digest_ok, seal_json, sha256_bytes
 
@@ -315,6 +320,13 @@ def _check_library(path: Path) -> dict[str, Any]:
     return record
 
 
+@functools.lru_cache(maxsize=1)
+def _fastcall_module() -> ModuleType | None:
+    """The fastcall extension for this process (runtime.fastcall), built by the native backend's compiler."""
+    cc = find_compiler()
+    return fastcall.binding(cc, _compiler_id(cc) if cc else "", cache_dir())
+
+
 class NativeBackend(_PerThread):
     """A compiled C actor behind the backend interface (``run`` for batches, ``act1`` for one observation)."""
 
@@ -365,6 +377,12 @@ class NativeBackend(_PerThread):
             if space is not None and int(np.prod(space.get("shape", [dim]))) != dim:
                 raise BackendError(f"{source}: its {key} {space.get('shape')} disagrees with the code's {dim}")
         self.integrity = "unverified"
+        # the batch-1 call: through the fastcall extension where it builds, else ctypes on bound rows
+        self._fast = _fastcall_module()
+        self._target = None
+        if self._fast is not None:
+            self._target = self._fast.target(ctypes.cast(self._act, ctypes.c_void_p).value, *code_dims)
+        self.act_path = "fastcall" if self._fast is not None else "ctypes"
         self._init_threads()
 
     @classmethod
@@ -403,11 +421,24 @@ class NativeBackend(_PerThread):
         copyto = np.copyto
         allow = self.allow_nonfinite
 
-        def act1(obs: np.ndarray) -> np.ndarray | None:  # its closure holds x and y, whose addresses C writes
+        def bound(obs: np.ndarray) -> np.ndarray | None:  # its closure holds x and y, whose addresses C writes
             copyto(x, obs)  # a float64 observation is converted here, into the bound row
             if call(px, py) and not allow:  # the C function refused a NaN or inf entry
                 return None
             return y.copy()
+
+        if self._fast is None:
+            return bound
+        fast_act, target, empty, f32, n = self._fast.act, self._target, np.empty, np.float32, self.act_dim
+
+        def act1(obs: np.ndarray) -> np.ndarray | None:  # one C call: the extension reads obs's buffer as it is
+            out = empty(n, f32)
+            r = fast_act(target, obs, out)
+            if r == 0:
+                return out
+            if r == 1:  # refused a NaN or inf entry (the action is NaN)
+                return out if allow else None
+            return bound(obs)  # not a C-contiguous float32/float64 buffer
 
         return act1
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import warnings
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import numpy.typing as npt
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
 
 SUPPORTED_FORMAT_VERSIONS = (1, 2)  # 1: before digests (read with a warning)
 _F32 = np.dtype(np.float32)
+_get_ident = threading.get_ident
 _F64 = np.dtype(np.float64)
 ENGINES: dict[str, type[OnnxBackend] | type[LiteRTBackend] | type[NativeBackend]] = {
     **BACKENDS,
@@ -70,6 +72,10 @@ class Policy:
         self.allow_nonfinite = bool(allow_nonfinite)
         backend.allow_nonfinite = self.allow_nonfinite
         self._act1 = backend.act1
+        # The batch-1 path of the first thread that acts, called directly by act() on that thread (other threads
+        # go through the backend's per-thread lookup): one Python call less on the hot path.
+        self._fast_thread: int | None = None
+        self._fast: Callable[[np.ndarray], np.ndarray | None] | None = None
         self.integrity = "unknown"
         self.observation_space = _box(metadata["observation_space"])
         self.action_space = _box(metadata["action_space"])
@@ -143,16 +149,26 @@ class Policy:
 
     def act(self, obs: npt.ArrayLike) -> np.ndarray:
         """Action(s) for one observation ``(obs_dim,)`` -> ``(act_dim,)``, or a batch -> ``(B, act_dim)``."""
-        if self._noise_shape:
-            return self._act_noise(obs)
-        # Fast path: one float32 observation of the right shape, on this thread's bound buffers; the
-        # finiteness check is the graph's own (or the backend's), and None sends a bad one below.
+        # Fast path: one float32 (or float64, MuJoCo's, converted on the way in) observation of the right shape,
+        # on the batch-1 path of the first thread that acted; the finiteness check is the graph's own (or the
+        # backend's), and None sends a bad observation below, to the checks that name what is wrong.
         if (
+            _get_ident() == self._fast_thread
+            and type(obs) is np.ndarray
+            and obs.shape == self._obs_shape
+            and (obs.dtype is _F32 or (obs.dtype is _F64 and not self.allow_nonfinite))
+        ):
+            a = self._fast(obs)  # type: ignore[misc]
+            if a is not None:
+                return a
+        elif self._noise_shape:
+            return self._act_noise(obs)
+        elif (
             type(obs) is np.ndarray
             and obs.shape == self._obs_shape
             and (obs.dtype is _F32 or (obs.dtype == _F64 and not self.allow_nonfinite))
-        ):
-            a = self._act1(obs)  # float64 (MuJoCo's) is converted by the copy into the bound float32 row
+        ):  # another thread, or the first call: this thread's path (the backend's per-thread lookup)
+            a = self._thread_act1()(obs)
             if a is not None:
                 return a
         x, single = self._prepare(obs)  # converted and checked (raises on bad input)
@@ -160,6 +176,12 @@ class Policy:
             a = self._act1(x[0])
             return a if a is not None else self._run(x)[0]
         return self._run(x)
+
+    def _thread_act1(self) -> Callable[[np.ndarray], np.ndarray | None]:
+        f = self._backend.thread_act1()
+        if self._fast_thread is None:  # a thread's ident is reused only once that thread has ended
+            self._fast, self._fast_thread = f, _get_ident()
+        return f
 
     def _act_noise(self, obs: npt.ArrayLike) -> np.ndarray:
         x, single = self._prepare(obs)

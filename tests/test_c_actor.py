@@ -536,3 +536,53 @@ def test_the_c_export_builds_its_final_file_with_the_compiler_that_gated_it(expo
     _, meta = c_export.export_c(exported_runs["lac-s"]["onnx"], out=tmp_path / "p.c")
     assert [p for p, _ in used] == ["float32", "float32"] and calls["choose"] == 1
     assert used[0][1] == used[1][1] and used[0][1] in found
+
+
+def test_the_fastcall_path_acts_as_the_ctypes_path_and_its_build_is_checked(c_exports, tmp_path, monkeypatch):
+    import runtime.native as native
+    from runtime import fastcall
+
+    cc = native.find_compiler()
+    monkeypatch.setattr(fastcall, "_LOADED", {})
+    mod = fastcall.binding(cc, native._compiler_id(cc), tmp_path)
+    assert mod is not None, "the fastcall extension did not build (Python's headers or a compiler missing)"
+    p = lac.load(c_exports["float32"])
+    assert p._backend.act_path == "fastcall"
+    monkeypatch.setenv("LAC_NATIVE_FASTCALL", "0")
+    native._fastcall_module.cache_clear()
+    try:
+        q = lac.load(c_exports["float32"])
+    finally:
+        native._fastcall_module.cache_clear()
+        monkeypatch.delenv("LAC_NATIVE_FASTCALL")
+    assert q._backend.act_path == "ctypes"
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(8, 55))
+    views = [x[0], x[1].astype(np.float32), np.asfortranarray(x)[2], x[5, ::-1], x[3].astype(np.int32), x[4].tolist()]
+    views.append(np.full(55, 3.5e38))  # float64 beyond float32's range: inf after the cast, refused by both
+    for obs in views:
+        if np.isfinite(np.asarray(obs, np.float32)).all():
+            np.testing.assert_array_equal(p.act(obs), q.act(obs))
+        else:
+            for pol in (p, q):
+                with pytest.raises(ValueError, match="outside float32's range"):
+                    pol.act(obs)
+    z = np.zeros(55, np.float32)
+    z[9] = np.nan
+    for pol in (p, q):
+        with pytest.raises(ValueError, match=r"NaN or inf \(first at index \[9\]\)"):
+            pol.act(z)
+    out = np.zeros(5, np.float32)
+    assert mod.act(p._backend._target, np.zeros(54, np.float32), out) == -1  # a wrong size: the general path
+    with pytest.raises(ValueError, match="act_dim"):
+        mod.act(p._backend._target, np.zeros(55, np.float32), np.zeros(4, np.float32))
+    # a damaged build in a cache is not loaded (its record is checked first): it is rebuilt there
+    (lib,) = [f for f in tmp_path.iterdir() if f.name.startswith("fastcall-") and not f.name.endswith(".json")]
+    other = tmp_path / "other"
+    other.mkdir()
+    shutil.copy(lib.with_name(lib.name + ".json"), other)
+    (other / lib.name).write_bytes(lib.read_bytes()[:-16] + b"\0" * 16)  # a copy never loaded in this process
+    assert fastcall._load(other / lib.name) is None
+    monkeypatch.setattr(fastcall, "_LOADED", {})
+    assert fastcall.binding(cc, native._compiler_id(cc), other) is not None
+    assert (other / lib.name).read_bytes() == lib.read_bytes()

@@ -26,18 +26,26 @@ def test_protocol_is_validated():
 
 
 @pytest.mark.parametrize("kind", ["flow", "diffusion"])
-def test_ten_step_graph_is_slower_than_its_one_step_twin(kind):
-    one = ref.ReferenceSpec("one", "1 step", kind, steps=1, **SMALL)
-    ten = ref.ReferenceSpec("ten", "10 steps", kind, steps=10, **SMALL)
-    p = Protocol(warmup=20, iters=300)
-    from runtime.latency import onnx_runner
+def test_the_ten_step_graph_runs_its_network_ten_times(kind):
+    # what makes a 10-step generative actor slower at batch 1 is structural (ten passes of its network); that it
+    # is slower in wall time is measured by the latency harness, not asserted here (shared machines are noisy)
+    import collections
 
-    means = {}
-    for spec in (one, ten):
+    import onnx
+    import onnxruntime as ort
+
+    gemms, outs = {}, {}
+    for steps in (1, 10):
+        spec = ref.ReferenceSpec(str(steps), f"{steps} steps", kind, steps=steps, **SMALL)
         fn, ex = ref.build(spec, 55, 5)
         inputs = tuple(np.random.default_rng(0).normal(size=x.shape).astype(np.float32) for x in ex)
-        means[spec.name] = summarize(time_calls(onnx_runner(ref.to_onnx_bytes(fn, inputs), inputs), p))["p50_ms"]
-    assert means["ten"] > 2 * means["one"], means
+        model = ref.to_onnx_bytes(fn, inputs)
+        gemms[steps] = collections.Counter(n.op_type for n in onnx.load_from_string(model).graph.node)["Gemm"]
+        sess = ort.InferenceSession(model, providers=["CPUExecutionProvider"])
+        outs[steps] = sess.run(None, dict(zip([i.name for i in sess.get_inputs()], inputs)))[0]
+        np.testing.assert_allclose(outs[steps], np.asarray(fn(*inputs)), atol=1e-5)
+    assert gemms[1] == len(SMALL["hidden"]) + 1 and gemms[10] == 10 * gemms[1], gemms
+    assert np.all(np.abs(outs[10]) <= 1.0) and not np.allclose(outs[10], outs[1])
 
 
 def test_reference_graphs_have_the_stated_structure():

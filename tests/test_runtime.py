@@ -250,11 +250,12 @@ def test_act_property(exported_runs, batch, dtype, scale, seed, wrong):
         np.testing.assert_allclose(a, np.stack([p.act(row) for row in x]), atol=1e-6)
 
 
-@pytest.mark.parametrize("fmt", ["onnx", "tflite"])
-def test_a_policy_shared_by_threads_gives_each_call_its_own_action(exported_runs, fmt):
+@pytest.mark.parametrize("fmt", ["onnx", "tflite", "c"])
+def test_a_policy_shared_by_threads_gives_each_call_its_own_action(exported_runs, c_exports, fmt):
     import threading
 
-    p = lac.load(exported_runs["lac-s"][fmt])
+    # the C actor: its first thread acts through Policy.act's direct path, the others through their own
+    p = lac.load(c_exports["float32"] if fmt == "c" else exported_runs["lac-s"][fmt])
     x = np.random.default_rng(5).normal(size=(64, 55)).astype(np.float32)
     serial_single = np.stack([p.act(row) for row in x])
     serial_batch = {b: p.act(x[:b]) for b in (3, 17)}
