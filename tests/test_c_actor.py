@@ -533,7 +533,7 @@ def test_the_c_export_builds_its_final_file_with_the_compiler_that_gated_it(expo
 
     monkeypatch.setattr(native, "choose_compiler", alternate)
     monkeypatch.setattr(native, "build", recording_build)
-    _, meta = c_export.export_c(exported_runs["lac-s"]["onnx"], out=tmp_path / "p.c")
+    c_export.export_c(exported_runs["lac-s"]["onnx"], out=tmp_path / "p.c")
     assert [p for p, _ in used] == ["float32", "float32"] and calls["choose"] == 1
     assert used[0][1] == used[1][1] and used[0][1] in found
 
