@@ -159,6 +159,7 @@ def c_loop(c_path: Path, floats: int, rounds: int = 400, cc: str | None = None) 
 def tiny_run(root: Path) -> Path:
     from export.artifact import export_policy
     from export.c_export import export_c
+    from export.gate import ExportOptions
     from lac.config import make_config
     from lac.data.generate import generate
     from lac.run.train import train
@@ -182,7 +183,7 @@ def tiny_run(root: Path) -> Path:
     export_policy(run_dir, "onnx")
     export_policy(run_dir, "tflite")
     export_c(run_dir)
-    export_c(run_dir, quantize="int8", gate_episodes=1)
+    export_c(run_dir, options=ExportOptions(quantize="int8", gate_episodes=1))
     return run_dir
 
 

@@ -5,16 +5,24 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
 
 from export.converters import onnx_from_jax, onnx_int8, tflite_from_jax
+from export.gate import (
+    ExportError,
+    ExportOptions,
+    ParityError,
+    refuse_a_failed_gate,
+    success_gate,
+)
 from export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
 from lac import __version__
 from lac.core.atomic import atomic_write_bytes, atomic_write_text
-from lac.core.errors import UserError
 from runtime.backends import CHECK_NAME, NOISE_NAME, sidecar_path
 from runtime.integrity import seal_json, seal_onnx, sha256_bytes
 
@@ -23,14 +31,6 @@ FORMAT = "lac-policy"
 FORMAT_VERSION = 2
 METADATA_KEY = "lac_policy"
 INPUT_NAME, OUTPUT_NAME = "observation", "action"
-
-
-class ExportError(UserError):
-    pass
-
-
-class ParityError(ExportError):
-    """The exported model disagrees with the JAX actor beyond the tolerance; nothing was written."""
 
 
 def _space(meta_space: dict | None, dim: int) -> dict:
@@ -164,20 +164,6 @@ def _tflite_runner(model: bytes) -> Callable:
 
 # ---- the export ------------------------------------------------------------------------------
 
-QUANTIZE = (None, "int8")
-DEFAULT_MAX_SUCCESS_DROP = 0.05  # 5 points of success over the gate's episodes
-DEFAULT_GATE_EPISODES = 50
-
-
-def _evaluate(*args, **kwargs):
-    from lac.core.evaluate import evaluate
-
-    return evaluate(*args, **kwargs)
-
-
-class QuantizationGateError(ExportError):
-    """The int8 artifact lost more success than allowed against the float one; nothing was written."""
-
 
 def default_artifact_path(run_dir: Path, fmt: str, quantize: str | None = None, inference: dict | None = None) -> Path:
     """policy.<fmt>, policy.int8.<fmt>, or with other inference settings e.g. policy.num_samples-1.<fmt>."""
@@ -215,64 +201,32 @@ def calibration_observations(dataset_obs, low: np.ndarray, high: np.ndarray) -> 
     return parity_observations(dataset_obs, low, high, n=1024, seed=1)
 
 
-def success_gate(
-    float_run: Callable, int8_run: Callable, env_id: str, episodes: int, seed: int, max_drop: float, progress: bool
-) -> dict:
-    """Success of the float and the int8 artifact over the same ``episodes`` seeded episodes."""
-    from lac.core.evaluate import make_env
+@dataclass
+class _Actor:
+    """A run's actor as the export sees it: the restored run, the jitted reference and the parity set."""
 
-    env = make_env(env_id)
-    out = {"episodes": int(episodes), "seed": int(seed), "max_success_drop": float(max_drop)}
-    for name, run in (("float", float_run), ("int8", int8_run)):
-        res = _evaluate(lambda o, run=run: run(o[None])[0], env, episodes, seed=seed, progress=progress)
-        out[f"{name}_success"] = res["success"]
-        out[f"{name}_return_mean"] = res["return_mean"]
-    env.close()
-    if out["float_success"] is None:
-        raise ExportError(
-            f"{env_id} reports no success (info['success'] or info['is_success']), which the int8 "
-            f"gate compares; export this run in float32"
-        )
-    out["success_drop"] = out["float_success"] - out["int8_success"]
-    return out
+    run: Any
+    state: Any
+    step: int
+    checkpoint: Path
+    obs_space: dict
+    act_space: dict
+    act: Callable  # the deployed inference, parameters baked in (what the converters trace)
+    reference: Callable  # the same on JAX, numpy out
+    dataset_obs: np.ndarray | None
+    obs: np.ndarray  # the parity set
+    obs_source: str
+    noise: np.ndarray | None
 
 
-def export_policy(
-    run_dir: str | Path,
-    fmt: str = "onnx",
-    out: str | Path | None = None,
-    opset: int = 20,
-    checkpoint_file: str | Path | None = None,
-    tolerance: float | None = None,
-    parity_n: int = 1000,
-    quantize: str | None = None,
-    max_success_drop: float = DEFAULT_MAX_SUCCESS_DROP,
-    gate_episodes: int = DEFAULT_GATE_EPISODES,
-    gate_seed: int = 0,
-    progress: bool = False,
-    inference: dict | None = None,
-) -> tuple[Path, dict]:
-    """Export the actor of ``run_dir``'s latest (or given) checkpoint; return ``(path, metadata)``.
-
-    Float artifacts must match the JAX actor within ``tolerance`` (the parity gate). With
-    ``quantize="int8"`` the float graph is built and parity-checked first, then quantized with
-    observations from the run's own data; the int8 artifact's action error against JAX is recorded,
-    and it is written only if its success over ``gate_episodes`` seeded episodes is at most
-    ``max_success_drop`` below the float artifact's on the same episodes.
-    """
+def _restore_actor(
+    run_dir: Path, checkpoint_file: str | Path | None, inference: dict | None, opts: ExportOptions
+) -> _Actor:
+    """The run's latest (or given) checkpoint, its recorded spaces and the parity set (checks what exports)."""
     from lac.data.loading import DatasetError
-    from lac.run import checkpoint as ckpt
     from lac.run.train import restore
 
-    if fmt not in TOLERANCE:
-        raise ExportError(f"unknown format {fmt!r}; choose onnx or tflite")
-    if quantize not in QUANTIZE:
-        raise ExportError(f"unknown quantization {quantize!r}; choose int8 (or none for float32)")
-    if quantize and gate_episodes < 1:
-        raise ExportError("an int8 export needs at least one gate episode (--gate-episodes)")
-    run_dir = Path(run_dir)
     run, state, step, ckpt_path = restore(run_dir, checkpoint_file, make_env=False, inference=inference)
-    meta_run = run.metadata
     obs_dim, act_dim = run.agent.obs_dim, run.agent.act_dim
     # The spaces were recorded at training time (restore() builds no env).
     trained = json.loads((run_dir / "metadata.json").read_text())
@@ -284,87 +238,153 @@ def export_policy(
             f"tanh output maps onto a bounded Box only"
         )
     family = run.agent.family
-    noise_shape = tuple(family.noise_shape())
-    if quantize and noise_shape:
+    if opts.quantize and family.noise_shape():
         raise ExportError(f"int8 export covers the deterministic family; {family.name} exports in float32")
     act = _actor_fn(run, state, act_space)
-    reference = jax.jit(act)
+    jitted = jax.jit(act)
     try:
         dataset_obs = run.train_data.observations
     except (AttributeError, DatasetError):
         dataset_obs = None
     low, high = np.asarray(obs_space["low"], float), np.asarray(obs_space["high"], float)
-    obs, source = parity_observations(dataset_obs, low, high, n=parity_n)
-    noise = parity_noise(len(obs), noise_shape)
+    obs, source = parity_observations(dataset_obs, low, high, n=opts.parity_n)
+    noise = parity_noise(len(obs), tuple(family.noise_shape()))
+    return _Actor(
+        run, state, int(step), ckpt_path, obs_space, act_space, act, lambda *x: np.asarray(jitted(*x)),
+        dataset_obs, obs, source, noise,
+    )  # fmt: skip
 
+
+def _float_artifact(
+    a: _Actor, fmt: str, opset: int, opts: ExportOptions, what: str
+) -> tuple[bytes, Callable, dict, float]:
+    """The float graph, its runner, its parity record and the seconds its conversion took, past the parity gate
+    against JAX (else :class:`ParityError`)."""
+    family = a.run.agent.family
+    noise_shape = tuple(family.noise_shape())
     t0 = time.time()
-    model, runner = _convert(act, fmt, obs_dim, opset, noise_shape=noise_shape)
-    convert_s = time.time() - t0
-    ref = lambda *x: np.asarray(reference(*x))  # noqa: E731
-    parity = measure(ref, runner, obs, noise=noise)
+    model, runner = _convert(a.act, fmt, a.run.agent.obs_dim, opset, noise_shape=noise_shape)
+    seconds = time.time() - t0
+    parity = measure(a.reference, runner, a.obs, noise=a.noise)
     # a sampler that divides by sqrt(alpha_t) (IDQL's) amplifies the engines' float32 rounding by its gain
     gain = float(family.rounding_gain)
-    tol = TOLERANCE[fmt] * gain if tolerance is None else float(tolerance)
-    parity.update(tolerance=tol, source=source)
-    if gain != 1.0 and tolerance is None:
+    tol = TOLERANCE[fmt] * gain if opts.tolerance is None else float(opts.tolerance)
+    parity.update(tolerance=tol, source=a.obs_source)
+    if gain != 1.0 and opts.tolerance is None:
         parity["tolerance_gain"] = gain
     passed = parity["max_abs"] <= tol
-    if not passed and family.critic_at_inference and noise is not None:  # a flip at a near-tie of two scores?
-        scored = _scored_fn(run, state, act_space)
-        _, scored_runner = _convert(scored, fmt, obs_dim, opset, noise_shape=noise_shape)
-        parity["selection"] = selection_parity(ref, runner, jax.jit(scored), scored_runner, obs, noise, act_dim, tol)
+    if not passed and family.critic_at_inference and a.noise is not None:  # a flip at a near-tie of two scores?
+        scored = _scored_fn(a.run, a.state, a.act_space)
+        _, scored_runner = _convert(scored, fmt, a.run.agent.obs_dim, opset, noise_shape=noise_shape)
+        ref = a.reference
+        parity["selection"] = selection_parity(
+            ref, runner, jax.jit(scored), scored_runner, a.obs, a.noise, a.run.agent.act_dim, tol
+        )
         passed = parity["selection"]["passed"]
     if not passed:
-        sel = parity.get("selection")
-        raise ParityError(
-            f"{fmt} export of {run_dir} failed parity: max |exported - JAX| = {parity['max_abs']:.3g} > {tol:g} "
-            f"(batch 64: max {parity['batch_64']['max_abs']:.3g}, mean {parity['batch_64']['mean_abs']:.3g}; "
-            f"batch 1: max {parity['batch_1']['max_abs']:.3g}, mean {parity['batch_1']['mean_abs']:.3g})"
-            + (
-                ""
-                if sel is None
-                else f"; candidates max {sel['candidates_max_abs']:.3g}, scores max {sel['scores_max_abs']:.3g} "
-                f"(scale {sel['scores_scale']:.3g}), {sel['unexplained_flips']} of {sel['flips']} differing actions "
-                f"not a near-tie of scores"
-            )
-            + "; no artifact was written"
-        )
+        raise ParityError(f"{what} failed parity: {_parity_summary(parity, tol)}; no artifact was written")
+    return model, runner, parity, seconds
+
+
+def _parity_summary(parity: dict, tol: float) -> str:
+    sel = parity.get("selection")
+    return (
+        f"max |exported - JAX| = {parity['max_abs']:.3g} > {tol:g} "
+        f"(batch 64: max {parity['batch_64']['max_abs']:.3g}, mean {parity['batch_64']['mean_abs']:.3g}; "
+        f"batch 1: max {parity['batch_1']['max_abs']:.3g}, mean {parity['batch_1']['mean_abs']:.3g})"
+    ) + (
+        ""
+        if sel is None
+        else f"; candidates max {sel['candidates_max_abs']:.3g}, scores max {sel['scores_max_abs']:.3g} "
+        f"(scale {sel['scores_scale']:.3g}), {sel['unexplained_flips']} of {sel['flips']} differing actions "
+        f"not a near-tie of scores"
+    )
+
+
+def _int8_artifact(
+    a: _Actor, fmt: str, opset: int, float_model: bytes, float_runner: Callable, parity: dict, opts: ExportOptions,
+    what: str,
+) -> tuple[bytes, dict, dict, float]:  # fmt: skip
+    """The int8 graph, its parity and quantization records and its conversion's seconds, past the success gate
+    against the float artifact (else :class:`QuantizationGateError`)."""
+    low, high = np.asarray(a.obs_space["low"], float), np.asarray(a.obs_space["high"], float)
+    calib, calib_source = calibration_observations(a.dataset_obs, low, high)
+    t0 = time.time()
+    model, runner = _convert(a.act, fmt, a.run.agent.obs_dim, opset, calibration=calib, float_model=float_model)
+    seconds = time.time() - t0
+    error = measure(a.reference, runner, a.obs)
+    error.update(source=a.obs_source)
+    gate = success_gate(float_runner, runner, a.run.metadata["env_id"], opts)
+    quantization = {
+        "scheme": "int8",
+        "recipe": _INT8_RECIPE[fmt],
+        "calibration": calib_source,
+        "float_parity": parity,
+        "action_error": error,
+        "gate": gate,
+    }
+    refuse_a_failed_gate(gate, error, what, "no artifact was written")
+    parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
+    return model, parity, quantization, seconds
+
+
+def export_policy(
+    run_dir: str | Path,
+    fmt: str = "onnx",
+    out: str | Path | None = None,
+    options: ExportOptions | None = None,
+    *,
+    opset: int = 20,
+    checkpoint_file: str | Path | None = None,
+    inference: dict | None = None,
+) -> tuple[Path, dict]:
+    """Export the actor of ``run_dir``'s latest (or given) checkpoint; return ``(path, metadata)``.
+
+    Float artifacts must match the JAX actor within ``options.tolerance`` (the parity gate). With
+    ``options.quantize="int8"`` the float graph is built and parity-checked first, then quantized with
+    observations from the run's own data; the int8 artifact's action error against JAX is recorded, and it
+    is written only if its success over ``options.gate_episodes`` seeded episodes is at most
+    ``options.max_success_drop`` below the float artifact's on the same episodes. ``inference``: the
+    family's inference settings other than the trained ones (``lac export --num-samples``).
+    """
+    opts = options or ExportOptions()
+    if fmt not in TOLERANCE:
+        raise ExportError(f"unknown format {fmt!r}; choose onnx or tflite")
+    run_dir = Path(run_dir)
+    a = _restore_actor(run_dir, checkpoint_file, inference, opts)
+    model, runner, parity, seconds = _float_artifact(a, fmt, opset, opts, f"{fmt} export of {run_dir}")
     quantization = None
-    if quantize:
-        calib, calib_source = calibration_observations(dataset_obs, low, high)
-        t0 = time.time()
-        float_runner = runner
-        model, runner = _convert(act, fmt, obs_dim, opset, calibration=calib, float_model=model)
-        convert_s += time.time() - t0
-        error = measure(ref, runner, obs)
-        error.update(source=source)
-        gate = success_gate(
-            float_runner, runner, meta_run["env_id"], gate_episodes, gate_seed, max_success_drop, progress
-        )
-        quantization = {
-            "scheme": "int8",
-            "recipe": _INT8_RECIPE[fmt],
-            "calibration": calib_source,
-            "float_parity": parity,
-            "action_error": error,
-            "gate": gate,
-        }
-        if gate["success_drop"] > max_success_drop:
-            raise QuantizationGateError(
-                f"int8 {fmt} export of {run_dir} refused: success {100 * gate['int8_success']:.1f}% against "
-                f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes (seed "
-                f"{gate_seed}), a drop of {100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} "
-                f"allowed (max |int8 - JAX| action error {error['max_abs']:.3g}, "
-                f"mean {error['batch_64']['mean_abs']:.3g}); "
-                f"no artifact was written. Export float32, or allow more with --max-success-drop"
-            )
-        parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
-    metadata = {
+    if opts.quantize:
+        what = f"int8 {fmt} export of {run_dir}"
+        model, parity, quantization, more = _int8_artifact(a, fmt, opset, model, runner, parity, opts, what)
+        seconds += more
+    metadata = _metadata(a, fmt, parity, round(seconds, 2), opts.quantize, inference)
+    if quantization is not None:
+        metadata["quantization"] = quantization
+    path = Path(out) if out is not None else default_artifact_path(run_dir, fmt, opts.quantize, inference)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if fmt == "onnx":
+        metadata["opset"] = opset
+        atomic_write_bytes(path, seal_onnx(with_onnx_metadata(model, metadata)))
+    else:
+        metadata["sha256"] = sha256_bytes(model)
+        atomic_write_bytes(path, model)
+        atomic_write_text(sidecar_path(path), json.dumps(seal_json(metadata), indent=2) + "\n")
+    return path, metadata
+
+
+def _metadata(a: _Actor, fmt: str, parity: dict, seconds: float, quantize: str | None, inference: dict | None) -> dict:
+    """The artifact's description: what it is, what it was trained as, its spaces and its gate's figures."""
+    from lac.run import checkpoint as ckpt
+
+    run, family = a.run, a.run.agent.family
+    noise_shape = tuple(family.noise_shape())
+    return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "artifact": fmt,
         "package_version": __version__,
-        "env_id": meta_run["env_id"],
+        "env_id": run.metadata["env_id"],
         "dataset": run.cfg.dataset or run.cfg.env,
         "preset": run.cfg.preset,
         "actor_hidden": list(run.cfg.actor_hidden),
@@ -381,32 +401,20 @@ def export_policy(
         "critic_in_graph": bool(family.critic_at_inference),
         # inference settings other than the trained ones (lac export --num-samples/--consistency-sample-steps)
         "inference": {k: v for k, v in (inference or {}).items() if v is not None} or None,
-        "training_step": int(step),
-        "checkpoint": ckpt_path.name,
-        "checkpoint_sha256": ckpt.digest(ckpt_path),
-        "observation_space": obs_space,
-        "action_space": act_space,
+        "training_step": a.step,
+        "checkpoint": a.checkpoint.name,
+        "checkpoint_sha256": ckpt.digest(a.checkpoint),
+        "observation_space": a.obs_space,
+        "action_space": a.act_space,
         "input_name": INPUT_NAME,
         "output_name": OUTPUT_NAME,
         # a quantized graph's check reads the quantized input (NaN becomes a number): int8 is checked in Python
         "input_check_output": None if quantize else CHECK_NAME,
         "precision": quantize or "float32",
         "parity": parity,
-        "conversion_seconds": round(convert_s, 2),
+        "conversion_seconds": seconds,
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    if quantization is not None:
-        metadata["quantization"] = quantization
-    path = Path(out) if out is not None else default_artifact_path(run_dir, fmt, quantize, inference)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if fmt == "onnx":
-        metadata["opset"] = opset
-        atomic_write_bytes(path, seal_onnx(with_onnx_metadata(model, metadata)))
-    else:
-        metadata["sha256"] = sha256_bytes(model)
-        atomic_write_bytes(path, model)
-        atomic_write_text(sidecar_path(path), json.dumps(seal_json(metadata), indent=2) + "\n")
-    return path, metadata
 
 
 _INT8_RECIPE = {

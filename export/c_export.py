@@ -11,11 +11,15 @@ from __future__ import annotations
 
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from export.c_actor import DEFAULT_BLOCK, CExportError, generate
+from export.gate import ExportError, ExportOptions, ParityError, refuse_a_failed_gate, success_gate
 from export.parity import TOLERANCE, measure, parity_observations
 from lac.core.atomic import atomic_write_text
 from runtime.integrity import sha256_bytes
@@ -34,10 +38,12 @@ def default_c_path(base: Path, quantize: str | None) -> Path:
     return Path(base) / (f"policy.{quantize}.c" if quantize else "policy.c")
 
 
-def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity_n: int, int8: bool = False):
-    """``(onnx_bytes, metadata, reference, parity_obs, parity_source, reference_name, run_dir, calibration)``; for
-    ``int8`` from an ``.onnx`` file, the parity set and calibration take its dataset when it is on this machine
-    (loaded for int8 only: a float32 export's parity set needs no data)."""
+def _source(
+    source: Path, checkpoint_file: str | Path | None, opset: int, parity_n: int, int8: bool = False
+) -> _Reference:
+    """The float ONNX graph of a run directory (exported here, behind its own gate) or of a ``.onnx`` file, and the
+    reference it is checked against; for ``int8`` from an ``.onnx`` file, the parity set and calibration take its
+    dataset when it is on this machine (loaded for int8 only: a float32 export's parity set needs no data)."""
     from export.artifact import _actor_fn, export_policy
     from export.parity import parity_observations as draw
     from runtime.backends import BackendError, OnnxBackend
@@ -60,7 +66,9 @@ def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity
         dataset_obs = _local_dataset_obs(meta.get("dataset")) if int8 else None
         obs, how = draw(dataset_obs, low, high, n=parity_n)
         calibration = _int8_calibration(dataset_obs, low, high)
-        return source.read_bytes(), meta, engine.run, obs, how, f"onnxruntime on {source.name}", None, calibration
+        return _Reference(
+            source.read_bytes(), meta, engine.run, f"onnxruntime on {source.name}", obs, how, calibration, None
+        )
     import jax
 
     from lac.data.loading import DatasetError
@@ -68,8 +76,9 @@ def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity
 
     with tempfile.TemporaryDirectory(prefix="lac-c-export-") as d:
         onnx_path, meta = export_policy(
-            source, "onnx", out=Path(d) / "policy.onnx", opset=opset, checkpoint_file=checkpoint_file, parity_n=parity_n
-        )
+            source, "onnx", Path(d) / "policy.onnx", ExportOptions(parity_n=parity_n), opset=opset,
+            checkpoint_file=checkpoint_file,
+        )  # fmt: skip
         model = onnx_path.read_bytes()
     run, state, _, _ = restore(source, checkpoint_file, make_env=False)
     reference = jax.jit(_actor_fn(run, state, meta["action_space"]))
@@ -81,7 +90,7 @@ def _source(source: Path, checkpoint_file: str | Path | None, opset: int, parity
     high = np.asarray(meta["observation_space"]["high"], float)
     obs, how = parity_observations(dataset_obs, low, high, n=parity_n)
     calibration = _int8_calibration(dataset_obs, low, high)
-    return model, meta, (lambda x: np.asarray(reference(x))), obs, how, "jax", source, calibration
+    return _Reference(model, meta, lambda x: np.asarray(reference(x)), "jax", obs, how, calibration, source)
 
 
 def _local_dataset_obs(dataset: str | None) -> np.ndarray | None:
@@ -109,30 +118,113 @@ def _int8_calibration(dataset_obs: np.ndarray | None, low: np.ndarray, high: np.
     return calibration_observations(None, low, high)[0]
 
 
+@dataclass
+class _Reference:
+    """What a C export is gated against, and from: the float ONNX graph and the actor it must match."""
+
+    model: bytes  # the float32 ONNX graph the C source is generated from
+    meta: dict  # its description
+    run: Callable  # the reference actor on a batch (JAX for a run directory, ONNX Runtime for a .onnx)
+    name: str  # what the reference is, for the parity record
+    obs: np.ndarray  # the parity set
+    obs_source: str
+    calibration: np.ndarray  # the int8 actor's calibration observations
+    run_dir: Path | None  # the run directory, when the source is one
+
+
+class _Builds:
+    """Generate, compile (the native backend's flags) and load C actors in a scratch directory, one compiler per
+    precision: the compiler that built the gated actor builds the final one (gcc and clang may round a sum
+    differently in its last bit, and the check below compares the two builds bit for bit)."""
+
+    def __init__(self, work: Path, ref: _Reference, desc: dict, c_name: str, h_name: str, block: int) -> None:
+        self.work, self.ref, self.desc, self.c_name, self.h_name, self.block = work, ref, desc, c_name, h_name, block
+        self.compiler: dict[str, str | None] = {}
+        self.count = 0
+
+    def __call__(self, precision: str, figures: dict | None = None) -> tuple[str, str, Any]:
+        """``(source, header, backend)`` of the actor in ``precision``; its description carries ``figures``."""
+        from runtime.native import NativeBackend, build, choose_compiler
+
+        d = dict(self.desc, precision=precision, **(figures or {}))
+        cal = self.ref.calibration if precision == "int8" else None
+        src, hdr, _ = generate(self.ref.model, self.h_name, d, precision=precision, block=self.block, calibration=cal)
+        tmp = self.work / str(self.count)
+        self.count += 1
+        tmp.mkdir()
+        (tmp / self.c_name).write_text(src)
+        (tmp / self.h_name).write_text(hdr)
+        if precision not in self.compiler:  # timed once per precision
+            self.compiler[precision] = choose_compiler(src.encode(), hdr.encode(), True)[0]
+        lib = build(tmp / self.c_name, out=tmp / "policy.so", cc=self.compiler[precision])
+        return src, hdr, NativeBackend(lib, source=str(tmp / self.c_name))
+
+
+def _description(ref: _Reference) -> dict:
+    """The C actor's description: its ONNX source's, less the figures of that artifact's own gate and format."""
+    skip = ("parity", "quantization", "opset", "conversion_seconds", "input_check_output", "description_sha256")
+    desc = {k: v for k, v in ref.meta.items() if k not in skip}
+    desc.update(artifact="c", source_artifact="onnx", source_sha256=sha256_bytes(ref.model))
+    return desc
+
+
+def _float_parity(ref: _Reference, float_c: Any, opts: ExportOptions, source: Path) -> dict:
+    """The float32 C actor's parity record against the reference (else :class:`ParityError`)."""
+    tol = C_TOLERANCE if opts.tolerance is None else float(opts.tolerance)
+    parity = measure(ref.run, float_c.run, ref.obs)
+    parity.update(tolerance=tol, source=ref.obs_source, reference=ref.name)
+    if not parity["max_abs"] <= tol:
+        raise ParityError(
+            f"C export of {source} failed parity: max |C - {ref.name}| = {parity['max_abs']:.3g} > "
+            f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written"
+        )
+    return parity
+
+
+_INT8_RECIPE = (
+    "int8 weights per output channel, 7-bit activation codes (per feature at the input, per tensor after), int32 "
+    "accumulation and fixed-point requantisation, float at the input and after the last layer; calibrated on 1,024 "
+    "dataset observations (in-box random ones without a dataset)"
+)
+
+
+def _int8_gate(
+    ref: _Reference, float_c: Any, int8_c: Any, parity: dict, opts: ExportOptions, source: Path
+) -> tuple[dict, dict]:
+    """The int8 C actor's parity and quantization records, past the success gate against the float32 C actor
+    (else :class:`QuantizationGateError`)."""
+    error = measure(ref.run, int8_c.run, ref.obs)
+    error.update(source=ref.obs_source, reference=ref.name)
+    gate = success_gate(float_c.run, int8_c.run, ref.meta["env_id"], opts)
+    quantization = {
+        "scheme": "int8",
+        "recipe": _INT8_RECIPE,
+        "float_parity": parity,
+        "action_error": error,
+        "gate": gate,
+    }
+    refuse_a_failed_gate(gate, error, f"int8 C export of {source}", "no file was written")
+    return {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}, quantization
+
+
 def export_c(
     source: str | Path,
     out: str | Path | None = None,
-    quantize: str | None = None,
+    options: ExportOptions | None = None,
+    *,
     checkpoint_file: str | Path | None = None,
     opset: int = 20,
-    parity_n: int = 1000,
     block: int = DEFAULT_BLOCK,
-    tolerance: float | None = None,
-    max_success_drop: float = 0.05,
-    gate_episodes: int = 50,
-    gate_seed: int = 0,
-    progress: bool = False,
 ) -> tuple[Path, dict]:
     """Write ``policy.c`` and ``policy.h`` (``policy.int8.*`` for int8) for a run directory or a ``.onnx`` file.
 
-    Refused (nothing written) past ``tolerance`` (1e-5) against the reference for float32, or past
-    ``max_success_drop`` of success against the float C actor over ``gate_episodes`` for int8.
+    Refused (nothing written) past ``options.tolerance`` (1e-5) against the reference for float32, or past
+    ``options.max_success_drop`` of success against the float C actor over ``options.gate_episodes`` for int8.
+    ``block``: output channels per packed float32 weight block (64 for SIMD hosts, 16 on a Cortex-M).
     """
-    from export.artifact import ExportError, ParityError, QuantizationGateError, success_gate
-    from runtime.native import NativeBackend, build, choose_compiler, find_compiler
+    from runtime.native import find_compiler
 
-    if quantize not in (None, "int8"):
-        raise ExportError(f"unknown quantization {quantize!r}; choose int8 (or none for float32)")
+    opts = options or ExportOptions()
     source = Path(source)
     if not source.exists():
         raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
@@ -141,85 +233,27 @@ def export_c(
             "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
             "or clang; $CC): e.g. apt-get install gcc"
         )
-    model, meta, reference, obs, how, ref_name, run_dir, calibration = _source(
-        source, checkpoint_file, opset, parity_n, int8=quantize == "int8"
-    )
-    if meta.get("noise"):
+    ref = _source(source, checkpoint_file, opset, opts.parity_n, int8=opts.quantize == "int8")
+    if ref.meta.get("noise"):
         raise CExportError(
-            f"{meta.get('family')} artifacts take noise as a second input; the C export converts "
+            f"{ref.meta.get('family')} artifacts take noise as a second input; the C export converts "
             f"the deterministic family's actors"
         )
-    base = run_dir if run_dir is not None else source.parent
-    c_path, h_path = c_paths(Path(out) if out is not None else default_c_path(base, quantize))
-    desc = {
-        k: v
-        for k, v in meta.items()
-        if k
-        not in ("parity", "quantization", "opset", "conversion_seconds", "input_check_output", "description_sha256")
-    }
-    desc.update(artifact="c", source_artifact="onnx", source_sha256=sha256_bytes(model))
+    base = ref.run_dir if ref.run_dir is not None else source.parent
+    c_path, h_path = c_paths(Path(out) if out is not None else default_c_path(base, opts.quantize))
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="lac-c-gate-") as work_dir:
-        work = Path(work_dir)
-
-        builds: list[Path] = []
-        compiler: dict[str, str | None] = {}  # per precision, the compiler its gated build used (gcc and clang
-        # round differently in the last bit, so the check below compares builds by one compiler)
-
-        def compile_and_run(precision: str, figures: dict | None):
-            """Generate, compile (the flags the native backend uses) and load; the description carries ``figures``."""
-            d = dict(desc, precision=precision, **(figures or {}))
-            cal = calibration if precision == "int8" else None
-            src, hdr, _ = generate(model, h_path.name, d, precision=precision, block=block, calibration=cal)
-            tmp = work / str(len(builds))
-            tmp.mkdir()
-            (tmp / c_path.name).write_text(src)
-            (tmp / h_path.name).write_text(hdr)
-            if precision not in compiler:  # timed once per precision: the final build must use the gated one's
-                compiler[precision] = choose_compiler(src.encode(), hdr.encode(), True)[0]
-            lib = build(tmp / c_path.name, out=tmp / "policy.so", cc=compiler[precision])
-            builds.append(lib)
-            return src, hdr, NativeBackend(lib, source=str(tmp / c_path.name))
-
-        _, _, float_c = compile_and_run("float32", None)
-        tol = C_TOLERANCE if tolerance is None else float(tolerance)
-        parity = measure(reference, float_c.run, obs)
-        parity.update(tolerance=tol, source=how, reference=ref_name)
-        if not parity["max_abs"] <= tol:
-            raise ParityError(
-                f"C export of {source} failed parity: max |C - {ref_name}| = {parity['max_abs']:.3g} > "
-                f"{tol:g} (batch 64 mean {parity['batch_64']['mean_abs']:.3g}); no file was written"
-            )
-        quantization = None
-        if quantize:
-            _, _, int8_c = compile_and_run("int8", None)
-            error = measure(reference, int8_c.run, obs)
-            error.update(source=how, reference=ref_name)
-            gate = success_gate(
-                float_c.run, int8_c.run, meta["env_id"], gate_episodes, gate_seed, max_success_drop, progress
-            )
-            quantization = {
-                "scheme": "int8",
-                "recipe": "int8 weights per output channel, 7-bit activation codes (per feature at the input, "
-                "per tensor after), int32 accumulation and fixed-point requantisation, float at the input and "
-                "after the last layer; calibrated on 1,024 dataset observations (in-box random ones without a "
-                "dataset)",
-                "float_parity": parity,
-                "action_error": error,
-                "gate": gate,
-            }
-            if gate["success_drop"] > max_success_drop:
-                raise QuantizationGateError(
-                    f"int8 C export of {source} refused: success {100 * gate['int8_success']:.1f}% against "
-                    f"{100 * gate['float_success']:.1f}% for float over the same {gate_episodes} episodes, a drop of "
-                    f"{100 * gate['success_drop']:.1f} points > {100 * max_success_drop:g} allowed (max action error "
-                    f"{error['max_abs']:.3g}); no file was written"
-                )
-            parity = {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}
-        figures = {"parity": parity} if quantization is None else {"parity": parity, "quantization": quantization}
-        src, hdr, final = compile_and_run(quantize or "float32", figures)
+        builds = _Builds(Path(work_dir), ref, _description(ref), c_path.name, h_path.name, block)
+        _, _, gated = builds("float32")
+        parity = _float_parity(ref, gated, opts, source)
+        figures: dict = {"parity": parity}
+        if opts.quantize:
+            float_c, (_, _, gated) = gated, builds("int8")
+            parity, quantization = _int8_gate(ref, float_c, gated, parity, opts, source)
+            figures = {"parity": parity, "quantization": quantization}
+        src, hdr, final = builds(opts.quantize or "float32", figures)
         # The final source differs from the gated one only in its description string: check it computes the same.
-        check = np.abs(final.run(obs[:64]) - (int8_c if quantize else float_c).run(obs[:64])).max()
+        check = np.abs(final.run(ref.obs[:64]) - gated.run(ref.obs[:64])).max()
         if check != 0.0:
             raise ExportError(f"the C actor with its description computes differently ({check:.3g}); not written")
         c_path.parent.mkdir(parents=True, exist_ok=True)

@@ -34,7 +34,7 @@ import dataclasses
 
 import numpy as np
 
-from export.c_actor import ELEMENTWISE, _array, elementwise_c
+from export.c_float import ELEMENTWISE, array_c, elementwise_c
 from export.onnx_graph import CExportError, _Op
 
 CODE_MAX = 127  # activation codes are 0..127: a pair of code x weight products fits an int16
@@ -346,8 +346,8 @@ def program(graph: dict, calibration: np.ndarray | None) -> dict:
         body.append(elementwise_c(op, 100 + k, src, dst, width[op.out], arrays))
         scratch = scratch or op.kind in ("gelu", "tanh")
         src = dst
-    arrays.append(_array("float", "L0", p.lo))
-    arrays.append(_array("float", "I0", p.inv))
+    arrays.append(array_c("float", "L0", p.lo))
+    arrays.append(array_c("float", "I0", p.inv))
     n0 = p.layers[0].n_pad
     body.append(f"""\
     /* the observation as 7-bit codes: a = round((x - L0) I0), saturating at 0 and 127 (I0 = 127 / range) */
@@ -362,16 +362,16 @@ def program(graph: dict, calibration: np.ndarray | None) -> dict:
     for k, layer in enumerate(p.layers):
         params += layer.n_in * layer.n_out + layer.n_out
         macs += layer.n_in * layer.n_out
-        arrays.append(_array("int8_t", f"W{k}", layer.weight, per_line=16))
-        arrays.append(_array("int32_t", f"B{k}", layer.bias))
+        arrays.append(array_c("int8_t", f"W{k}", layer.weight, per_line=16))
+        arrays.append(array_c("int32_t", f"B{k}", layer.bias))
         head = (
             f"    /* {layer.name}: int8 [{layer.n_in} -> {layer.n_out}], codes padded to {layer.n_pad}; "
             f"int32 dot products, "
         )
         if layer.dequant is None:
             assert layer.mult is not None and layer.table is not None
-            arrays.append(_array("int32_t", f"M{k}", layer.mult))
-            arrays.append(_array("uint8_t", f"T{k}", layer.table, per_line=16))
+            arrays.append(array_c("int32_t", f"M{k}", layer.mult))
+            arrays.append(array_c("uint8_t", f"T{k}", layer.table, per_line=16))
             pad = p.layers[k + 1].n_pad
             body.append(f"""\
 {head}requantised ((x M{k} >> {layer.shift}) + {layer.zero}), then table T{k} ({_ops_text(layer.between)}) */
@@ -386,7 +386,7 @@ def program(graph: dict, calibration: np.ndarray | None) -> dict:
 """)
             cur, nxt = nxt, cur
         else:
-            arrays.append(_array("float", f"D{k}", layer.dequant))
+            arrays.append(array_c("float", f"D{k}", layer.dequant))
             body.append(f"""\
 {head}dequantised per channel to float */
     lac_dots({cur}, W{k}, {layer.n_pad}, {layer.n_out}, acc);

@@ -73,11 +73,12 @@ def exported_runs(tiny_data_dir, tmp_path_factory):
 def c_exports(exported_runs, tmp_path_factory):
     """The LAC-S run's actor as C: float32 and int8 (gate of one episode), in a directory of their own."""
     from export.c_export import export_c
+    from export.gate import ExportOptions
 
     d = tmp_path_factory.mktemp("c-actor")
     run_dir = exported_runs["lac-s"]["run_dir"]
     f, fmeta = export_c(run_dir, out=d / "policy.c")
-    q, qmeta = export_c(run_dir, out=d / "policy.int8.c", quantize="int8", gate_episodes=1)
+    q, qmeta = export_c(run_dir, out=d / "policy.int8.c", options=ExportOptions(quantize="int8", gate_episodes=1))
     return {"float32": f, "int8": q, "meta": {"float32": fmeta, "int8": qmeta}, "run_dir": run_dir}
 
 
@@ -86,6 +87,7 @@ def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
     """Every kind of artifact the runtime serves: float/int8 x ONNX/TFLite (LAC-S), a generative family's
     ONNX and TFLite (FQL), and the C actor (float32 and int8) on the native backend."""
     from export.artifact import export_policy
+    from export.gate import ExportOptions
     from lac.config import make_config
     from lac.run.train import train
 
@@ -94,7 +96,7 @@ def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
     d = tmp_path_factory.mktemp("kinds")
     for fmt in ("onnx", "tflite"):
         out[f"int8-{fmt}"], _ = export_policy(
-            run_dir, fmt, out=d / f"policy.int8.{fmt}", quantize="int8", gate_episodes=1
+            run_dir, fmt, out=d / f"policy.int8.{fmt}", options=ExportOptions(quantize="int8", gate_episodes=1)
         )
     cfg = make_config(
         "tiny",

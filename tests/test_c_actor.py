@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import lac
-from export import c_actor
+from export import c_actor, c_float
 from export.c_actor import CExportError, generate
 from export.edge import build, missing, parse_actions, run, sizes
 from lac.run.train import restore
@@ -83,10 +83,10 @@ def test_tanh_and_gelu_approximations_are_within_their_measured_bound(tmp_path):
     xs = x.reshape(-1, n).astype(np.float64)
     t, g = y[:, :n].astype(np.float64), y[:, n:].astype(np.float64)
     tanh_err = np.abs(t - np.tanh(xs)).max()
-    exact_gelu = 0.5 * xs * (1 + np.tanh(c_actor.GELU_K * (xs + 0.044715 * xs**3)))
+    exact_gelu = 0.5 * xs * (1 + np.tanh(c_float.GELU_K * (xs + 0.044715 * xs**3)))
     gelu_err = (np.abs(g - exact_gelu) / np.maximum(1.0, np.abs(xs))).max()
-    assert tanh_err <= c_actor.TANH_MAX_ABS_ERROR, tanh_err
-    assert gelu_err <= 2 * c_actor.TANH_MAX_ABS_ERROR, gelu_err  # 0.5 |x| times tanh's error, plus rounding
+    assert tanh_err <= c_float.TANH_MAX_ABS_ERROR, tanh_err
+    assert gelu_err <= 2 * c_float.TANH_MAX_ABS_ERROR, gelu_err  # 0.5 |x| times tanh's error, plus rounding
     assert np.all(np.abs(t) <= 1.0) and np.all(np.diff(t[0]) >= 0)  # bounded and monotone on a row
 
 

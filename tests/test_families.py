@@ -401,6 +401,7 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
     import re
 
     from export.artifact import ParityError, export_policy
+    from export.gate import ExportOptions
     from lac.algo.actors.idql import select_best
     from lac.run.train import restore
 
@@ -413,7 +414,9 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
         np.asarray(run.agent.policy(state)(obs, noise)),
     )
     with pytest.raises(ParityError, match="candidates max") as err:
-        export_policy(straight, "onnx", out=straight / "strict.onnx", tolerance=1e-12, parity_n=64)
+        export_policy(
+            straight, "onnx", out=straight / "strict.onnx", options=ExportOptions(tolerance=1e-12, parity_n=64)
+        )
     cand = float(re.search(r"candidates max ([0-9.e+-]+)", str(err.value)).group(1))
     assert cand <= 1e-5 and not (straight / "strict.onnx").exists()
 

@@ -136,9 +136,12 @@ def test_jax_backend_runs_the_same_graphs():
 
 def test_int8_artifact_is_timed_next_to_float_with_its_size(exported_runs, tmp_path):
     from export.artifact import export_policy
+    from export.gate import ExportOptions
 
     run_dir = exported_runs["lac-s"]["run_dir"]
-    int8, _ = export_policy(run_dir, "onnx", out=tmp_path / "p.int8.onnx", quantize="int8", gate_episodes=1)
+    int8, _ = export_policy(
+        run_dir, "onnx", out=tmp_path / "p.int8.onnx", options=ExportOptions(quantize="int8", gate_episodes=1)
+    )
     doc = run_latency(
         [exported_runs["lac-s"]["onnx"], int8],
         baselines="none",

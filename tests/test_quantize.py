@@ -4,9 +4,13 @@ import numpy as np
 import pytest
 
 import export.artifact as art
+import export.gate as gate
 import lac
-from export.artifact import QuantizationGateError, export_policy
+from export.artifact import export_policy
+from export.gate import ExportOptions, QuantizationGateError
 from lac.run.train import restore
+
+INT8_1 = ExportOptions(quantize="int8", gate_episodes=1)
 
 
 def jax_actor(run_dir):
@@ -17,7 +21,7 @@ def jax_actor(run_dir):
 @pytest.mark.parametrize("fmt", ["onnx", "tflite"])
 def test_int8_export_records_its_error_and_gate(exported_runs, fmt):
     run_dir = exported_runs["lac-s"]["run_dir"]
-    path, meta = export_policy(run_dir, fmt, quantize="int8", gate_episodes=2)
+    path, meta = export_policy(run_dir, fmt, options=ExportOptions(quantize="int8", gate_episodes=2))
     assert path.name == f"policy.int8.{fmt}"
     q = meta["quantization"]
     assert meta["precision"] == "int8" and q["scheme"] == "int8"
@@ -55,15 +59,15 @@ def _probe_evaluator(run_dir):
 @pytest.mark.parametrize("fmt", ["onnx", "tflite"])
 def test_broken_calibration_is_refused_and_nothing_is_written(exported_runs, tmp_path, monkeypatch, fmt):
     run_dir = exported_runs["lac-s"]["run_dir"]
-    monkeypatch.setattr(art, "_evaluate", _probe_evaluator(run_dir))
+    monkeypatch.setattr(gate, "_evaluate", _probe_evaluator(run_dir))
     # the stand-in passes a well-calibrated int8 artifact...
-    _, meta = export_policy(run_dir, fmt, out=tmp_path / f"good.{fmt}", quantize="int8", gate_episodes=1)
+    _, meta = export_policy(run_dir, fmt, out=tmp_path / f"good.{fmt}", options=INT8_1)
     assert meta["quantization"]["gate"]["int8_success"] == 1.0
     # ...and a calibration on zeros collapses the actor, which the gate refuses
     monkeypatch.setattr(art, "calibration_observations", lambda d, lo, hi: (np.zeros((64, 55), np.float32), "zeros"))
     out = tmp_path / f"broken.{fmt}"
     with pytest.raises(QuantizationGateError, match=r"refused: success 0.0% against 100.0%.*no artifact was written"):
-        export_policy(run_dir, fmt, out=out, quantize="int8", gate_episodes=1)
+        export_policy(run_dir, fmt, out=out, options=INT8_1)
     assert not out.exists() and not (tmp_path / f"broken.{fmt}.json").exists()
 
 

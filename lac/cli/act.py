@@ -183,6 +183,18 @@ def add_export(sub) -> None:
     )
 
 
+def _export_options(args):
+    from export.gate import ExportOptions
+
+    return ExportOptions(
+        quantize=args.quantize,
+        max_success_drop=args.max_success_drop / 100.0,
+        gate_episodes=args.gate_episodes,
+        gate_seed=args.gate_seed,
+        progress=True,
+    )
+
+
 def run_export(args) -> int:
     from export.artifact import export_policy
 
@@ -192,13 +204,9 @@ def run_export(args) -> int:
         args.run_dir,
         args.format,
         args.out,
+        _export_options(args),
         opset=args.opset,
         checkpoint_file=args.checkpoint,
-        quantize=args.quantize,
-        max_success_drop=args.max_success_drop / 100.0,
-        gate_episodes=args.gate_episodes,
-        gate_seed=args.gate_seed,
-        progress=True,
         inference=_inference(args),
     )
     par = meta["parity"]
@@ -234,17 +242,9 @@ def run_export_c(args) -> int:
     from export.c_export import export_c
 
     path, meta = export_c(
-        args.run_dir,
-        args.out,
-        quantize=args.quantize,
-        checkpoint_file=args.checkpoint,
-        opset=args.opset,
+        args.run_dir, args.out, _export_options(args), checkpoint_file=args.checkpoint, opset=args.opset,
         block=args.c_block,
-        max_success_drop=args.max_success_drop / 100.0,
-        gate_episodes=args.gate_episodes,
-        gate_seed=args.gate_seed,
-        progress=True,
-    )
+    )  # fmt: skip
     c, par = meta["c"], meta["parity"]
     header = Path(meta["c_files"]["header"])
     kind = "int8 weights and activations" if meta["precision"] == "int8" else f"{meta['precision']} weights"
