@@ -156,18 +156,7 @@ def train(
     try:
         step = start
         while step < cfg.total_steps:
-            if step >= cfg.steps:  # online fine-tuning: one environment step, then one gradient step on both data
-                chunk = 1
-                if book.online is None and book.eval_episodes and not any(e["step"] == step for e in book.evals):
-                    book.evaluate(state, step, bar)  # the offline policy's success, the "before" of the pair
-                book.online_phase().step(state)
-                state, info = update(state, book.batches.sample())
-            else:
-                chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
-                if chunk == 1:
-                    state, info = update(state, sampler.sample())
-                else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
-                    state, info = fused(state, sampler.sample_many(chunk))
+            state, info, chunk = _update_call(state, step, cfg, book, sampler, (update, fused), intervals, bar)
             step += chunk
             if bar is not None:
                 bar.update(chunk)
@@ -186,6 +175,25 @@ def train(
         _write_csv(run_dir / "metrics.jsonl", run_dir / "metrics.csv")
         book.saver.wait()  # (also when training stopped: the last checkpoint reaches the disk)
     return book.finish(state, start)
+
+
+def _update_call(state, step: int, cfg: Config, book: Bookkeeping, sampler, updates, intervals, bar):
+    """``(state, info, steps)``: the next call of the update from ``step`` on; offline, as many steps as reach the
+    next log, evaluation or checkpoint in one call (``updates_per_call`` at most); online, one environment step and
+    one gradient step on the mixed data."""
+    update, fused = updates
+    if step >= cfg.steps:  # online fine-tuning: one environment step, then one gradient step on both data
+        if book.online is None and book.eval_episodes and not any(e["step"] == step for e in book.evals):
+            book.evaluate(state, step, bar)  # the offline policy's success, the "before" of the pair
+        book.online_phase().step(state)
+        state, info = update(state, book.batches.sample())
+        return state, info, 1
+    chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
+    if chunk == 1:
+        state, info = update(state, sampler.sample())
+    else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
+        state, info = fused(state, sampler.sample_many(chunk))
+    return state, info, chunk
 
 
 def progress_bar(cfg: Config, start: int):
