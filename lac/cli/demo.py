@@ -25,23 +25,14 @@ def run_demo(
     seed: int = 0,
     zoo_episodes: int = 10,
 ) -> dict:
+    """The demo's seven steps: data, training, export, acting, latency, the zoo's policies, where things went."""
     from runtime.zoo import entries  # (the base install's loader: no MuJoCo)
 
     if any(c.get("env_id") for c in entries()):  # a video will be rendered: MuJoCo's GL backend before MuJoCo
         from lac.core.video import prepare_headless
 
         prepare_headless()
-    import numpy as np
-
-    import lac
-    from export.artifact import export_policy
-    from lac.bench import markdown_table, run_latency
-    from lac.config import make_config
-    from lac.core.atomic import atomic_write_text
-    from lac.core.evaluate import evaluate, make_env
     from lac.data.generate import generate
-    from lac.run.train import train
-    from runtime.latency import Protocol
 
     out = Path(out_dir).resolve()
     data_dir, run_dir = out / "data", out / "run"
@@ -56,8 +47,44 @@ def run_demo(
         f"({episodes} train episodes of 1001 steps, {workers} workers)"
     )
     train_file, val_file = generate(ENV, data_dir, episodes=episodes, workers=workers, seed=seed)
-
     step(f"2/7 train lac-s for {steps} steps (32-layer ResMLP categorical critic, [256]x2 actor)")
+    ev = _train(data_dir, run_dir, steps, eval_episodes, seed)
+    step("3/7 export the actor to ONNX (parity-checked against JAX)")
+    onnx_path = _export(run_dir)
+    step("4/7 lac.load the artifact (no JAX on this path) and act in the environment")
+    _act(onnx_path, seed)
+    step(
+        f"5/7 latency at batch 1 ({iters} measured calls): the artifact vs a 10-step flow and a 10-step diffusion actor"
+    )
+    doc, latency_files = _latency(onnx_path, out, iters)
+    step(f"6/7 the zoo's trained policies: {zoo_episodes} seeded episodes each, timed at batch 1")
+    zoo = zoo_showcase(out, zoo_episodes, seed + 1000, iters, workers)
+    step("7/7 where everything went")
+    files = {
+        "dataset": [str(train_file), str(val_file)],
+        "run directory": str(run_dir),
+        "checkpoints": str(run_dir / "checkpoints"),
+        "metrics": str(run_dir / "metrics.csv"),
+        "evaluations": str(run_dir / "eval.jsonl"),
+        "learning curve": str(run_dir / "learning_curve.png"),
+        "ONNX policy": str(onnx_path),
+        "latency results": latency_files,
+    }
+    if zoo is not None:
+        files["zoo results"] = [str(p) for p in zoo["files"]]
+    for k, v in files.items():
+        print(f"{k:16s} {', '.join(v) if isinstance(v, list) else v}")
+    _closing(ev, steps, episodes, doc, zoo, zoo_episodes)
+    total = time.time() - t_start
+    print(f"Demo took {total / 60:.1f} min.")
+    return {"files": files, "eval": ev, "latency": doc, "zoo": zoo, "seconds": total}
+
+
+def _train(data_dir: Path, run_dir: Path, steps: int, eval_episodes: int, seed: int) -> dict | None:
+    """Step 2: ``lac-s`` on the demo's data (resumed where an earlier demo left it); its last evaluation."""
+    from lac.config import make_config
+    from lac.run.train import train
+
     cfg = make_config(
         "lac-s",
         env=ENV,
@@ -71,14 +98,26 @@ def run_demo(
     )
     resume = (run_dir / "config.json").exists()
     summary = train(cfg if not resume else None, run_dir=run_dir, resume=resume, steps=steps)
-    ev = summary["evals"][-1] if summary["evals"] else None
+    return summary["evals"][-1] if summary["evals"] else None
 
-    step("3/7 export the actor to ONNX (parity-checked against JAX)")
+
+def _export(run_dir: Path) -> Path:
+    """Step 3: the ONNX artifact, behind its parity gate."""
+    from export.artifact import export_policy
+
     onnx_path, meta = export_policy(run_dir, "onnx")
     par = meta["parity"]
     print(f"parity on {par['source']}: max |ONNX - JAX| {par['max_abs']:.2e} (tolerance {par['tolerance']:g})")
+    return onnx_path
 
-    step("4/7 lac.load the artifact (no JAX on this path) and act in the environment")
+
+def _act(onnx_path: Path, seed: int) -> None:
+    """Step 4: the artifact through ``lac.load`` (no JAX), one action and one episode."""
+    import numpy as np
+
+    import lac
+    from lac.core.evaluate import evaluate, make_env
+
     policy = lac.load(onnx_path)
     print(policy)
     env = make_env(policy.metadata["env_id"])
@@ -88,9 +127,13 @@ def run_demo(
     rollout = evaluate(policy.act, env, episodes=1, seed=seed + 123)
     print(f"one episode with the ONNX policy: success {rollout['success']:.0f}, length {rollout['length_mean']:.0f}")
 
-    step(
-        f"5/7 latency at batch 1 ({iters} measured calls): the artifact vs a 10-step flow and a 10-step diffusion actor"
-    )
+
+def _latency(onnx_path: Path, out: Path, iters: int) -> tuple[dict, list[str]]:
+    """Step 5: the artifact against a 10-step flow and a 10-step diffusion actor at batch 1; the files written."""
+    from lac.bench import markdown_table, run_latency
+    from lac.core.atomic import atomic_write_text
+    from runtime.latency import Protocol
+
     doc = run_latency(
         [onnx_path],
         baselines="FBRAC,IDQL",
@@ -102,28 +145,13 @@ def run_demo(
     table = markdown_table(doc)
     atomic_write_text(latency_md, table)
     print(table)
+    return doc, [str(latency_json), str(latency_md)]
 
-    step(f"6/7 the zoo's trained policies: {zoo_episodes} seeded episodes each, timed at batch 1")
-    zoo = zoo_showcase(out, zoo_episodes, seed + 1000, iters, workers)
 
-    step("7/7 where everything went")
-    files = {
-        "dataset": [str(train_file), str(val_file)],
-        "run directory": str(run_dir),
-        "checkpoints": str(run_dir / "checkpoints"),
-        "metrics": str(run_dir / "metrics.csv"),
-        "evaluations": str(run_dir / "eval.jsonl"),
-        "learning curve": str(run_dir / "learning_curve.png"),
-        "ONNX policy": str(onnx_path),
-        "latency results": [str(latency_json), str(latency_md)],
-    }
-    if zoo is not None:
-        files["zoo results"] = [str(p) for p in zoo["files"]]
-    for k, v in files.items():
-        print(f"{k:16s} {', '.join(v) if isinstance(v, list) else v}")
+def _closing(ev: dict | None, steps: int, episodes: int, doc: dict, zoo: dict | None, zoo_episodes: int) -> None:
+    """The closing lines: the demo run's success, its latency against the generative actors, the zoo's table."""
     lac_s = next(r for r in doc["results"] if r.get("artifact") == "onnx")
     ratios = {r["method"]: r["mean_ms"] / lac_s["mean_ms"] for r in doc["results"] if r["method"] in ("FBRAC", "IDQL")}
-    total = time.time() - t_start
     if ev is not None:
         print(
             f"\nlac-s after {steps} steps on {episodes} episodes: success {100 * ev['success']:.0f}% over "
@@ -144,8 +172,6 @@ def run_demo(
         video = next((r for r in zoo["rows"] if "video" in r), None)
         if video is not None:
             print(f"video of zoo:{video['name']} (episode seeds {video['video_seeds']}): {video['video']}")
-    print(f"Demo took {total / 60:.1f} min.")
-    return {"files": files, "eval": ev, "latency": doc, "zoo": zoo, "seconds": total}
 
 
 def zoo_episodes(name: str, env_id: str, episodes: int, seed: int, video: str | None) -> dict:
