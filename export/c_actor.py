@@ -41,6 +41,10 @@ from runtime.integrity import seal_c
 
 GENERATOR_VERSION = "3"  # 2: GELU and Tanh as vectorisable passes; 3: the full int8 actor, split action layer
 DEFAULT_BLOCK = 64  # output channels per packed block: SIMD hosts (16 suits a Cortex-M; docs/edge.md)
+# lac export --target: the float32 layout's block where the actor will run. 64 outputs are eight AVX2 or sixteen
+# NEON accumulators; on a Cortex-M4F 16 keep theirs in the FPU's registers (2.6 instructions per multiply-add
+# against 4.5 at 64, benchmarks/edge_targets.py).
+TARGET_BLOCK = {"host": 64, "aarch64": 64, "cortex-m": 16}
 
 
 def generate(
@@ -236,6 +240,7 @@ __all__ = [
     "GENERATOR_VERSION",
     "SUPPORTED_OPS",
     "TANH_MAX_ABS_ERROR",
+    "TARGET_BLOCK",
     "CExportError",
     "generate",
     "read_graph",

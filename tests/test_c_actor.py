@@ -489,8 +489,8 @@ def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch
             "c",
             "--out",
             str(out),
-            "--c-block",
-            "16",
+            "--target",
+            "cortex-m",
         ],
         capture_output=True,
         text=True,
@@ -498,7 +498,7 @@ def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch
     )
     assert r.returncode == 0, r.stderr[-2000:]
     assert "parity vs jax" in r.stdout and "(tolerance 1e-05)" in r.stdout and out.with_suffix(".h").exists()
-    assert lac.load(out).metadata["c"]["block"] == 16
+    assert lac.load(out).metadata["c"]["block"] == 16  # --target cortex-m's block
     r = subprocess.run(
         [sys.executable, "-m", "lac.cli", "eval", "--policy", str(out), "--episodes", "1"],
         capture_output=True,
@@ -586,3 +586,16 @@ def test_the_fastcall_path_acts_as_the_ctypes_path_and_its_build_is_checked(c_ex
     monkeypatch.setattr(fastcall, "_LOADED", {})
     assert fastcall.binding(cc, native._compiler_id(cc), other) is not None
     assert (other / lib.name).read_bytes() == lib.read_bytes()
+
+
+def test_the_export_target_sets_the_block_and_c_block_overrides_it():
+    from export.c_actor import TARGET_BLOCK
+    from lac.cli.act import TARGETS, c_block
+    from lac.cli.main import build_parser
+
+    assert tuple(sorted(TARGET_BLOCK)) == TARGETS
+    parse = build_parser().parse_args
+    blocks = {t: c_block(parse(["export", "run", "--format", "c", "--target", t])) for t in TARGETS}
+    assert blocks == {"aarch64": 64, "cortex-m": 16, "host": 64}
+    assert c_block(parse(["export", "run", "--format", "c"])) == 64
+    assert c_block(parse(["export", "run", "--format", "c", "--target", "cortex-m", "--c-block", "32"])) == 32

@@ -8,6 +8,8 @@ from pathlib import Path
 
 from lac.core.errors import UserError
 
+TARGETS = ("aarch64", "cortex-m", "host")  # lac export --target (export.c_actor.TARGET_BLOCK's keys)
+
 
 def add_eval(sub) -> None:
     p = sub.add_parser(
@@ -175,11 +177,19 @@ def add_export(sub) -> None:
     p.add_argument("--gate-seed", type=int, default=0, help="int8 gate: seed of the evaluation episodes")
     _inference_options(p)
     p.add_argument(
+        "--target",
+        default="host",
+        choices=TARGETS,
+        help="c: where the actor will run, which sets the float32 weight layout's default block (host and "
+        "aarch64: 64 outputs, whose accumulators a SIMD unit's registers hold; cortex-m: 16, which stay in the "
+        "FPU's registers); default host",
+    )
+    p.add_argument(
         "--c-block",
         type=int,
-        default=64,
+        default=None,
         metavar="N",
-        help="c: output channels per packed weight block (default 64, for SIMD hosts; 16 on a Cortex-M: docs/edge.md)",
+        help="c: output channels per packed float32 weight block, overriding --target's (docs/edge.md)",
     )
 
 
@@ -238,12 +248,19 @@ def run_export(args) -> int:
     return 0
 
 
+def c_block(args) -> int:
+    """The float32 C actor's block: ``--c-block`` where given, else ``--target``'s (export.c_actor.TARGET_BLOCK)."""
+    from export.c_actor import TARGET_BLOCK
+
+    return args.c_block if args.c_block is not None else TARGET_BLOCK[args.target]
+
+
 def run_export_c(args) -> int:
     from export.c_export import export_c
 
     path, meta = export_c(
         args.run_dir, args.out, _export_options(args), checkpoint_file=args.checkpoint, opset=args.opset,
-        block=args.c_block,
+        block=c_block(args),
     )  # fmt: skip
     c, par = meta["c"], meta["parity"]
     header = Path(meta["c_files"]["header"])
