@@ -207,28 +207,54 @@ def zoo_showcase(out: Path, episodes: int, seed: int, iters: int, workers: int =
 
     The episodes run in ``workers`` processes (an entry's outcome does not depend on which); the timing runs
     afterwards, one entry at a time in this process, with nothing else of the demo running beside it."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    import numpy as np
-    from tqdm import tqdm
-
-    import lac
-    from lac.bench import method_name, plot
     from lac.core.atomic import atomic_write_text
-    from runtime.latency import Protocol, summarize, time_calls
     from runtime.zoo import entries, zoo_dir
 
     cards = [c for c in entries() if c.get("env_id")]
     if not cards:
         print(f"the zoo ({zoo_dir()}) has no trained policy yet: step skipped")
         return None
+    cards, headline, envs = _zoo_order(cards)
+    results = _zoo_run_episodes(cards, out, episodes, seed, workers, headline)
+    rows, files = _zoo_rows(cards, results, seed, iters)
+    # one reference for every latency ratio: the headline entry (a batch-1 call's cost is the network's, whatever
+    # the task)
+    ref = next((r for r, c in zip(rows, cards) if c is headline), None)
+    ref_ms, ref_name = (ref["p50_ms"], ref["name"]) if ref else (None, None)
+    table = _zoo_table(rows, episodes, seed, iters, ref_ms, ref_name)
+    print(table)
+    md, js = out / "zoo.md", out / "zoo.json"
+    atomic_write_text(md, table)
+    atomic_write_text(js, json.dumps({"episodes": episodes, "seed": seed, "rows": rows}, indent=2))
+    files[:0] = [md, js, *_zoo_figures(rows, envs, out)]
+    return {
+        "rows": rows,
+        "files": files,
+        "ref_ms": ref_ms,
+        "ref": ref_name,
+        "headline": headline["name"] if headline else None,
+    }
+
+
+def _zoo_order(cards: list[dict]) -> tuple[list[dict], dict | None, list[str]]:
+    """The cards grouped by task, the headline's task first; the headline (the best LAC-S entry by its card)."""
     refs = {
         env: _reference([c for c in cards if c["env_id"] == env]) for env in dict.fromkeys(c["env_id"] for c in cards)
     }
     headline = max((r for r in refs.values() if r is not None), key=lambda c: c["success"] or 0.0, default=None)
     envs = sorted(refs, key=lambda e: headline is None or e != headline["env_id"])  # the headline's task first
-    cards = [c for e in envs for c in cards if c["env_id"] == e]
+    return [c for e in envs for c in cards if c["env_id"] == e], headline, envs
+
+
+def _zoo_run_episodes(
+    cards: list[dict], out: Path, episodes: int, seed: int, workers: int, headline: dict | None
+) -> list[dict]:
+    """Each card's episodes, in ``workers`` processes; the headline's video is recorded on the way."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
     workers = max(1, min(workers, len(cards)))
     with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [
@@ -247,6 +273,17 @@ def zoo_showcase(out: Path, episodes: int, seed: int, iters: int, workers: int =
             for f in futures:  # in order; the bar counts them as they are collected
                 results.append(f.result())
                 bar.update()
+    return results
+
+
+def _zoo_rows(cards: list[dict], results: list[dict], seed: int, iters: int) -> tuple[list[dict], list[Path]]:
+    """One row per card (its episodes' success and its batch-1 latency, timed here one entry at a time) and the
+    videos written."""
+    import numpy as np
+
+    import lac
+    from runtime.latency import Protocol, summarize, time_calls
+
     rows, files = [], []
     for c, res in zip(cards, results):
         policy = lac.load(f"zoo:{c['name']}", seed=seed)
@@ -268,10 +305,12 @@ def zoo_showcase(out: Path, episodes: int, seed: int, iters: int, workers: int =
         if "video" in res:
             files.append(Path(res["video"]))
             rows[-1]["video"], rows[-1]["video_seeds"] = res["video"], res["video_seeds"]
-    # one reference for every latency ratio: the headline entry (a batch-1 call's cost is the network's, whatever
-    # the task)
-    ref = next((r for r, c in zip(rows, cards) if c is headline), None)
-    ref_ms, ref_name = (ref["p50_ms"], ref["name"]) if ref else (None, None)
+    return rows, files
+
+
+def _zoo_table(
+    rows: list[dict], episodes: int, seed: int, iters: int, ref_ms: float | None, ref_name: str | None
+) -> str:
     lines = [
         f"the zoo's policies, {episodes} episodes from seed {seed} per task, batch-1 latency (onnxruntime, "
         f"{iters} calls) measured here; the ratio is to zoo:{ref_name}",
@@ -280,19 +319,20 @@ def zoo_showcase(out: Path, episodes: int, seed: int, iters: int, workers: int =
         "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
-        base = ref_ms
-        ratio = f"{r['p50_ms'] / base:.1f}x" if base else "-"
+        ratio = f"{r['p50_ms'] / ref_ms:.1f}x" if ref_ms else "-"
         lines.append(
             f"| zoo:{r['name']} | {r['family']} | {r['training_step']} | {100 * r['success']:.0f}% | "
             f"{1000 * r['p50_ms']:.0f} us | {ratio} | {r['return_mean']:.1f} |"
         )
-    table = "\n".join(lines) + "\n"
-    print(table)
-    md, js = out / "zoo.md", out / "zoo.json"
-    atomic_write_text(md, table)
-    atomic_write_text(js, json.dumps({"episodes": episodes, "seed": seed, "rows": rows}, indent=2))
+    return "\n".join(lines) + "\n"
+
+
+def _zoo_figures(rows: list[dict], envs: list[str], out: Path) -> list[Path]:
+    """Figure 1 per task: success against latency, every point measured above."""
+    from lac.bench import method_name, plot
+
     figures = []
-    for i, env in enumerate(envs):  # Figure 1 per task: success against latency, every point measured above
+    for i, env in enumerate(envs):
         here = [r for r in rows if r["env_id"] == env]
         doc = {
             "results": [
@@ -307,11 +347,4 @@ def zoo_showcase(out: Path, episodes: int, seed: int, iters: int, workers: int =
         }
         task = here[0]["name"].split("/")[0]
         figures.append(plot(doc, out / ("figure1.png" if i == 0 else f"figure1-{task}.png")))
-    files[:0] = [md, js, *figures]
-    return {
-        "rows": rows,
-        "files": files,
-        "ref_ms": ref_ms,
-        "ref": ref_name,
-        "headline": headline["name"] if headline else None,
-    }
+    return figures
