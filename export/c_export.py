@@ -207,6 +207,18 @@ def _int8_gate(
     return {**error, "tolerance": None, "gated_by": "success (see quantization.gate)"}, quantization
 
 
+def _check_can_export(source: Path) -> None:
+    from runtime.native import find_compiler
+
+    if not source.exists():
+        raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
+    if find_compiler() is None:
+        raise ExportError(
+            "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
+            "or clang; $CC): e.g. apt-get install gcc"
+        )
+
+
 def export_c(
     source: str | Path,
     out: str | Path | None = None,
@@ -222,17 +234,8 @@ def export_c(
     ``options.max_success_drop`` of success against the float C actor over ``options.gate_episodes`` for int8.
     ``block``: output channels per packed float32 weight block (64 for SIMD hosts, 16 on a Cortex-M).
     """
-    from runtime.native import find_compiler
-
-    opts = options or ExportOptions()
-    source = Path(source)
-    if not source.exists():
-        raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
-    if find_compiler() is None:
-        raise ExportError(
-            "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
-            "or clang; $CC): e.g. apt-get install gcc"
-        )
+    opts, source = options or ExportOptions(), Path(source)
+    _check_can_export(source)
     ref = _source(source, checkpoint_file, opset, opts.parity_n, int8=opts.quantize == "int8")
     if ref.meta.get("noise"):
         raise CExportError(

@@ -20,6 +20,7 @@ import numpy as np
 from flax.core.scope import VariableDict
 
 from export.converters import onnx_from_jax, tflite_from_jax
+from lac.algo.networks import MLP
 
 
 @dataclass(frozen=True)
@@ -62,17 +63,6 @@ LAC_REFERENCES: dict[str, ReferenceSpec] = {
     "LAC-S": ReferenceSpec("LAC-S", "Det. [256]x2", "deterministic", hidden=(256, 256)),
     "LAC-L": ReferenceSpec("LAC-L", "Det. [512]x4", "deterministic", hidden=(512, 512, 512, 512)),
 }
-
-
-class MLP(nn.Module):
-    hidden: tuple[int, ...]
-    out: int
-
-    @nn.compact
-    def __call__(self, x):
-        for h in self.hidden:
-            x = nn.gelu(nn.Dense(h)(x))
-        return nn.Dense(self.out)(x)
 
 
 def _apply(net: nn.Module, params: VariableDict, x: jax.Array) -> jax.Array:

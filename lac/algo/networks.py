@@ -1,4 +1,4 @@
-"""Networks (flax.linen): the ResMLP categorical critic (eq. 8-9), a plain MLP critic, the actor."""
+"""Networks (flax.linen): the ResMLP categorical critic (eq. 8-9) and the one plain MLP (the actors, other critics)."""
 
 from __future__ import annotations
 
@@ -52,44 +52,53 @@ def mish(x):
     return x * jnp.tanh(nn.softplus(x))
 
 
-class MLPCritic(nn.Module):
-    """A plain critic: concat(s, a) -> [Dense -> ReLU] x depth -> Dense(outputs) (TD3+BC's, the ablation's);
-    with ``layer_norm``, [Dense -> GELU -> LayerNorm] x depth (the FQL repository's value MLP); ``mish``:
-    [Dense -> Mish] x depth (CAC's); ``kernels``: their initialiser."""
-
-    width: int = 256
-    depth: int = 2
-    outputs: int = 1
-    layer_norm: bool = False
-    kernels: str = "lecun"  # glorot: the FQL and IDQL codes'; torch: PyTorch's Linear (CAC's code)
-    activation: str = "relu"  # or "mish" (CAC's code)
-
-    @nn.compact
-    def __call__(self, obs, action=None):
-        x = obs if action is None else jnp.concatenate([obs, action], axis=-1)
-        init = {"glorot": glorot(), "torch": TORCH_INIT}.get(self.kernels, LECUN)
-        act = mish if self.activation == "mish" else nn.relu
-        for _ in range(self.depth):
-            x = nn.Dense(self.width, kernel_init=init)(x)
-            x = nn.LayerNorm()(nn.gelu(x)) if self.layer_norm else act(x)
-        return nn.Dense(self.outputs, kernel_init=init)(x)
+KERNELS = ("lecun", "glorot", "torch")  # flax's default; the FQL and IDQL codes'; PyTorch's Linear (CAC's code)
 
 
 class MLP(nn.Module):
-    """The generative actors' networks: [Dense -> GELU] x len(hidden) -> Dense(outputs), no squashing
-    (``glorot``: the FQL repository's initialisation, for the families run on its implementation)."""
+    """The one plain network: ``[Dense -> activation (-> LayerNorm)]`` per hidden width, then ``Dense(outputs)``
+    (``-> tanh`` with ``squash``), over the concatenated inputs.
+
+    As configured here it is LAC's light actor (GELU, lecun-normal kernels, ``squash``), ReBRAC's (the FQL
+    repository's Gaussian actor's mean: Glorot-uniform kernels, the last at ``final_scale`` 0.01, ``squash``),
+    the generative actors' networks (GELU, no squashing), TD3+BC's critic (ReLU), the FQL repository's value
+    MLP (GELU then LayerNorm) and CAC's critic (Mish, PyTorch's kernels): ``make_critic``, ``make_actor`` and the
+    families build it."""
 
     hidden: Sequence[int]
     outputs: int
-    glorot: bool = False
+    activation: str = "gelu"  # gelu, relu or mish
+    layer_norm: bool = False  # LayerNorm after each hidden activation
+    kernels: str = "lecun"  # lecun, glorot or torch (KERNELS)
+    final_scale: float = 0.0  # > 0: the last kernel's Glorot scale (the hidden ones Glorot at 1), whatever kernels
+    squash: bool = False  # tanh on the output (a deterministic actor's action in [-1, 1])
 
     @nn.compact
     def __call__(self, *inputs):
-        x = jnp.concatenate(inputs, axis=-1)
-        init = glorot() if self.glorot else LECUN
+        x = inputs[0] if len(inputs) == 1 else jnp.concatenate(inputs, axis=-1)
+        init = {"glorot": glorot(), "torch": TORCH_INIT}.get(self.kernels, LECUN)
+        last = init
+        if self.final_scale > 0:
+            init, last = glorot(), glorot(self.final_scale)
+        # looked up at each call, not kept at import: the ONNX converter replaces nn.gelu while it traces (one Gelu
+        # node, not its arithmetic)
+        act = {"gelu": nn.gelu, "relu": nn.relu, "mish": mish}[self.activation]
         for h in self.hidden:
-            x = nn.gelu(nn.Dense(h, kernel_init=init)(x))
-        return nn.Dense(self.outputs, kernel_init=init)(x)
+            x = act(nn.Dense(h, kernel_init=init)(x))
+            if self.layer_norm:
+                x = nn.LayerNorm()(x)
+        x = nn.Dense(self.outputs, kernel_init=last)(x)
+        return jnp.tanh(x) if self.squash else x
+
+
+class Actor(MLP):
+    """The deterministic families' actor, ``tanh(MLP(s))`` (``make_actor``): an MLP under the name its role gives
+    it in traced graphs (a TFLite artifact's tensor names carry it)."""
+
+
+class MLPCritic(MLP):
+    """A plain critic (``make_critic``: TD3+BC's, the FQL repository's value MLP, CAC's): an MLP under its role's
+    name, as :class:`Actor`."""
 
 
 class FourierTime(nn.Module):
@@ -157,24 +166,6 @@ class CACNet(nn.Module):
         return nn.Dense(self.outputs, kernel_init=TORCH_INIT)(h)
 
 
-class Actor(nn.Module):
-    """The light deterministic actor: [Dense -> GELU] x len(hidden) -> Dense -> tanh. ``final_scale`` > 0: the
-    FQL repository's Gaussian actor's mean network (Glorot-uniform kernels, the last at that scale), whose mode
-    tanh(mean) is what ReBRAC acts with."""
-
-    hidden: Sequence[int]
-    action_dim: int
-    final_scale: float = 0.0
-
-    @nn.compact
-    def __call__(self, obs):
-        x = obs
-        init, last = (glorot(), glorot(self.final_scale)) if self.final_scale > 0 else (LECUN, LECUN)
-        for h in self.hidden:
-            x = nn.gelu(nn.Dense(h, kernel_init=init)(x))
-        return jnp.tanh(nn.Dense(self.action_dim, kernel_init=last)(x))
-
-
 def make_critic(cfg, outputs: int | None = None, ensemble: int | None = None) -> nn.Module:
     """The configured critic backbone (``outputs``: atoms or 1 by default; 1 for a state-value head).
 
@@ -183,30 +174,28 @@ def make_critic(cfg, outputs: int | None = None, ensemble: int | None = None) ->
     """
     if outputs is None:
         outputs = cfg.num_atoms if cfg.critic_loss == "categorical" else 1
+    module: type[nn.Module]
     if cfg.critic == "resmlp":
-        module, args = ResMLPCritic, (cfg.critic_width, cfg.critic_blocks, cfg.critic_sublayers, outputs)
-    else:
-        args = (
-            cfg.critic_width,
-            cfg.critic_depth,
-            outputs,
-            cfg.critic == "mlp_ln",
-            cfg.critic_init,
-            "mish" if cfg.critic == "mlp_mish" else "relu",
-        )
-        module = MLPCritic
+        module, kwargs = ResMLPCritic, dict(width=cfg.critic_width, blocks=cfg.critic_blocks)
+        kwargs.update(sublayers=cfg.critic_sublayers, outputs=outputs)
+    else:  # mlp: TD3+BC's (ReLU); mlp_ln: the FQL repository's value MLP; mlp_mish: CAC's
+        activation = {"mlp": "relu", "mlp_ln": "gelu", "mlp_mish": "mish"}[cfg.critic]
+        module, kwargs = MLPCritic, dict(hidden=(cfg.critic_width,) * cfg.critic_depth, outputs=outputs)
+        kwargs.update(activation=activation, layer_norm=cfg.critic == "mlp_ln", kernels=cfg.critic_init)
     ensemble = cfg.critic_ensemble if ensemble is None else ensemble
     if ensemble == 1:
-        return module(*args)
+        return module(**kwargs)
     stacked = nn.vmap(
         module, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=None, out_axes=0, axis_size=ensemble
     )
-    return stacked(*args)
+    return stacked(**kwargs)
 
 
 def make_actor(cfg, action_dim: int) -> Actor:
-    """The deterministic families' actor: LAC's (lecun-normal), or ReBRAC's as the FQL repository builds it."""
-    return Actor(tuple(cfg.actor_hidden), action_dim, final_scale=0.01 if cfg.family == "rebrac" else 0.0)
+    """The deterministic families' actor, ``tanh(MLP(s))``: LAC's (GELU, lecun-normal), or ReBRAC's as the FQL
+    repository builds it (Glorot-uniform, the last kernel at scale 0.01)."""
+    final_scale = 0.01 if cfg.family == "rebrac" else 0.0
+    return Actor(tuple(cfg.actor_hidden), action_dim, final_scale=final_scale, squash=True)
 
 
 def count_params(params) -> int:

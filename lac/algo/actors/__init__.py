@@ -124,7 +124,7 @@ class Generative(Family):
     def net(self):
         from lac.algo.networks import MLP
 
-        return MLP(tuple(self.cfg.actor_hidden), self.act_dim, glorot=self.glorot)
+        return MLP(tuple(self.cfg.actor_hidden), self.act_dim, kernels="glorot" if self.glorot else "lecun")
 
     def noise_shape(self):
         return (self.act_dim,)
