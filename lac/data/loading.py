@@ -158,7 +158,7 @@ def ensure_files(
 
 
 def load_singletask(
-    dataset: str,
+    dataset: str | DatasetName,
     data_dir=None,
     *,
     generate_missing: bool = False,
@@ -167,7 +167,8 @@ def load_singletask(
     progress: bool = False,
     **gen_kwargs,
 ):
-    """Load a singletask dataset: ``(env, train, val)`` with OGBench's rewards and masks.
+    """Load a singletask dataset (a name, or its parsed :class:`DatasetName`): ``(env, train, val)`` with OGBench's
+    rewards and masks.
 
     ``env`` is the singletask evaluation env (None when ``make_env`` is False); ``val`` is None unless
     ``with_val`` (a sharded release's validation split is its first shard's). The training arrays are the
@@ -177,11 +178,11 @@ def load_singletask(
     """
     from lac.data import cache
 
-    name = parse(dataset)
+    name = dataset if isinstance(dataset, DatasetName) else parse(dataset)  # parsed once, by the caller or here
     if not name.singletask:
         raise DatasetError(
-            f"{dataset!r} is a goal-conditioned data name; training needs a singletask name such as "
-            f"{name.singletask_name!r}"
+            f"{dataset if isinstance(dataset, str) else name.base!r} is a goal-conditioned data name; training "
+            f"needs a singletask name such as {name.singletask_name!r}"
         )
     pairs = ensure_files(name, data_dir, generate_missing, **gen_kwargs)
     sources = [train for train, _ in pairs]

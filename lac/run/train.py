@@ -57,9 +57,9 @@ class Run:
             env, train_ds, info = load_own(cfg.dataset, cfg.eval_env, make_env=make_env)
             env_id, num_subtasks, spaces = info["env_id"], 1, (info["observation_space"], info["action_space"])
         else:
-            name = parse(cfg.env)
+            name = parse(cfg.env)  # once: the loader takes the parsed name
             env, train_ds, _ = load_singletask(
-                cfg.env, cfg.data_dir, generate_missing=cfg.generate_data, make_env=make_env, with_val=False
+                name, cfg.data_dir, generate_missing=cfg.generate_data, make_env=make_env, with_val=False
             )
             env_id, num_subtasks = name.env_id, name.num_subtasks
             spaces = (box_dict(env.observation_space), box_dict(env.action_space)) if env is not None else (None, None)
