@@ -276,9 +276,8 @@ def _float_artifact(
     if not passed and family.critic_at_inference and a.noise is not None:  # a flip at a near-tie of two scores?
         scored = _scored_fn(a.run, a.state, a.act_space)
         _, scored_runner = _convert(scored, fmt, a.run.agent.obs_dim, opset, noise_shape=noise_shape)
-        ref = a.reference
         parity["selection"] = selection_parity(
-            ref, runner, jax.jit(scored), scored_runner, a.obs, a.noise, a.run.agent.act_dim, tol
+            a.reference, runner, jax.jit(scored), scored_runner, a.obs, a.noise, a.run.agent.act_dim, tol
         )
         passed = parity["selection"]["passed"]
     if not passed:

@@ -247,11 +247,12 @@ def export_c(
     t0 = time.time()
     with tempfile.TemporaryDirectory(prefix="lac-c-gate-") as work_dir:
         builds = _Builds(Path(work_dir), ref, _description(ref), c_path.name, h_path.name, block)
-        _, _, gated = builds("float32")
-        parity = _float_parity(ref, gated, opts, source)
+        _, _, float_c = builds("float32")
+        parity = _float_parity(ref, float_c, opts, source)
         figures: dict = {"parity": parity}
+        gated = float_c  # the build the final one must compute exactly as
         if opts.quantize:
-            float_c, (_, _, gated) = gated, builds("int8")
+            _, _, gated = builds("int8")
             parity, quantization = _int8_gate(ref, float_c, gated, parity, opts, source)
             figures = {"parity": parity, "quantization": quantization}
         src, hdr, final = builds(opts.quantize or "float32", figures)
