@@ -351,25 +351,33 @@ def export_policy(
         raise ExportError(f"unknown format {fmt!r}; choose onnx or tflite")
     run_dir = Path(run_dir)
     a = _restore_actor(run_dir, checkpoint_file, inference, opts)
-    model, runner, parity, seconds = _float_artifact(a, fmt, opset, opts, f"{fmt} export of {run_dir}")
+    payload, metadata = _artifact(a, fmt, opts, opset, inference, f"{fmt} export of {run_dir}")
+    path = Path(out) if out is not None else default_artifact_path(run_dir, fmt, opts.quantize, inference)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(path, payload)
+    if fmt == "tflite":
+        atomic_write_text(sidecar_path(path), json.dumps(seal_json(metadata), indent=2) + "\n")
+    return path, metadata
+
+
+def _artifact(
+    a: _Actor, fmt: str, opts: ExportOptions, opset: int, inference: dict | None, what: str
+) -> tuple[bytes, dict]:
+    """The artifact file's bytes (an ONNX graph carries its sealed description; a TFLite model's goes beside it) and
+    its description, past the parity gate and, for int8, the success gate."""
+    model, runner, parity, seconds = _float_artifact(a, fmt, opset, opts, what)
     quantization = None
     if opts.quantize:
-        what = f"int8 {fmt} export of {run_dir}"
-        model, parity, quantization, more = _int8_artifact(a, fmt, opset, model, runner, parity, opts, what)
+        model, parity, quantization, more = _int8_artifact(a, fmt, opset, model, runner, parity, opts, f"int8 {what}")
         seconds += more
     metadata = _metadata(a, fmt, parity, round(seconds, 2), opts.quantize, inference)
     if quantization is not None:
         metadata["quantization"] = quantization
-    path = Path(out) if out is not None else default_artifact_path(run_dir, fmt, opts.quantize, inference)
-    path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "onnx":
         metadata["opset"] = opset
-        atomic_write_bytes(path, seal_onnx(with_onnx_metadata(model, metadata)))
-    else:
-        metadata["sha256"] = sha256_bytes(model)
-        atomic_write_bytes(path, model)
-        atomic_write_text(sidecar_path(path), json.dumps(seal_json(metadata), indent=2) + "\n")
-    return path, metadata
+        return seal_onnx(with_onnx_metadata(model, metadata)), metadata
+    metadata["sha256"] = sha256_bytes(model)
+    return model, metadata
 
 
 def _metadata(a: _Actor, fmt: str, parity: dict, seconds: float, quantize: str | None, inference: dict | None) -> dict:

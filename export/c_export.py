@@ -20,7 +20,7 @@ import numpy as np
 
 from export.c_actor import DEFAULT_BLOCK, CExportError, generate
 from export.gate import ExportError, ExportOptions, ParityError, refuse_a_failed_gate, success_gate
-from export.parity import TOLERANCE, measure, parity_observations
+from export.parity import TOLERANCE, measure
 from lac.core.atomic import atomic_write_text
 from runtime.integrity import sha256_bytes
 
@@ -44,7 +44,7 @@ def _source(
     """The float ONNX graph of a run directory (exported here, behind its own gate) or of a ``.onnx`` file, and the
     reference it is checked against; for ``int8`` from an ``.onnx`` file, the parity set and calibration take its
     dataset when it is on this machine (loaded for int8 only: a float32 export's parity set needs no data)."""
-    from export.artifact import _actor_fn, export_policy
+    from export.artifact import _artifact, _restore_actor
     from export.parity import parity_observations as draw
     from runtime.backends import BackendError, OnnxBackend
 
@@ -69,28 +69,11 @@ def _source(
         return _Reference(
             source.read_bytes(), meta, engine.run, f"onnxruntime on {source.name}", obs, how, calibration, None
         )
-    import jax
-
-    from lac.data.loading import DatasetError
-    from lac.run.train import restore
-
-    with tempfile.TemporaryDirectory(prefix="lac-c-export-") as d:
-        onnx_path, meta = export_policy(
-            source, "onnx", Path(d) / "policy.onnx", ExportOptions(parity_n=parity_n), opset=opset,
-            checkpoint_file=checkpoint_file,
-        )  # fmt: skip
-        model = onnx_path.read_bytes()
-    run, state, _, _ = restore(source, checkpoint_file, make_env=False)
-    reference = jax.jit(_actor_fn(run, state, meta["action_space"]))
-    try:
-        dataset_obs = run.train_data.observations
-    except (AttributeError, DatasetError):
-        dataset_obs = None
-    low = np.asarray(meta["observation_space"]["low"], float)
-    high = np.asarray(meta["observation_space"]["high"], float)
-    obs, how = parity_observations(dataset_obs, low, high, n=parity_n)
-    calibration = _int8_calibration(dataset_obs, low, high)
-    return _Reference(model, meta, lambda x: np.asarray(reference(x)), "jax", obs, how, calibration, source)
+    a = _restore_actor(source, checkpoint_file, None, ExportOptions(parity_n=parity_n))  # (restored once)
+    model, meta = _artifact(a, "onnx", ExportOptions(parity_n=parity_n), opset, None, f"onnx export of {source}")
+    low, high = np.asarray(a.obs_space["low"], float), np.asarray(a.obs_space["high"], float)
+    calibration = _int8_calibration(a.dataset_obs, low, high)
+    return _Reference(model, meta, a.reference, "jax", a.obs, a.obs_source, calibration, source)
 
 
 def _local_dataset_obs(dataset: str | None) -> np.ndarray | None:

@@ -544,7 +544,7 @@ def test_the_fastcall_path_acts_as_the_ctypes_path_and_its_build_is_checked(c_ex
 
     cc = native.find_compiler()
     monkeypatch.setattr(fastcall, "_LOADED", {})
-    mod = fastcall.binding(cc, native._compiler_id(cc), tmp_path)
+    mod = fastcall.binding(cc, native.compiler_id(cc), tmp_path)
     assert mod is not None, "the fastcall extension did not build (Python's headers or a compiler missing)"
     p = lac.load(c_exports["float32"])
     assert p._backend.act_path == "fastcall"
@@ -584,7 +584,7 @@ def test_the_fastcall_path_acts_as_the_ctypes_path_and_its_build_is_checked(c_ex
     (other / lib.name).write_bytes(lib.read_bytes()[:-16] + b"\0" * 16)  # a copy never loaded in this process
     assert fastcall._load(other / lib.name) is None
     monkeypatch.setattr(fastcall, "_LOADED", {})
-    assert fastcall.binding(cc, native._compiler_id(cc), other) is not None
+    assert fastcall.binding(cc, native.compiler_id(cc), other) is not None
     assert (other / lib.name).read_bytes() == lib.read_bytes()
 
 

@@ -196,7 +196,7 @@ def test_finetuning_continues_the_run_resumes_exactly_after_a_kill_and_exports(t
 
 
 def test_an_unfinished_run_and_a_changed_exploration_are_refused(tmp_path, tiny_data_dir):
-    from lac.run.train import RunDirError
+    from lac.run.bookkeeping import RunDirError
 
     quiet = {"log": lambda *_: None}
     train(tiny(tiny_data_dir, steps=20), run_dir=tmp_path / "r", **quiet)

@@ -11,7 +11,8 @@ import pytest
 
 from lac.config import make_config
 from lac.run import checkpoint
-from lac.run.train import DivergenceError, RunDirError, restore, train
+from lac.run.bookkeeping import DivergenceError, RunDirError
+from lac.run.train import restore, train
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
 

@@ -3,3 +3,7 @@
 
 class UserError(Exception):
     """Base class: the message says what went wrong and what to do about it."""
+
+
+class ConfigError(UserError, ValueError):
+    """A configuration value that cannot work."""

@@ -301,7 +301,8 @@ def finetune(
     import shutil
 
     from lac.run import checkpoint
-    from lac.run.train import RunDirError, load_config, train
+    from lac.run.bookkeeping import RunDirError
+    from lac.run.train import load_config, train
 
     src = Path(run_dir)
     cfg = load_config(src)

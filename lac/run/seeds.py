@@ -62,7 +62,8 @@ def train_seeds(
     """Train ``cfg`` for each of ``seeds`` as one vmapped state, or resume the seeds' ``run_dirs`` (all at one
     step; ``cfg`` None; ``settings``: the ``RESUME_SETTINGS`` to change, e.g. ``steps``); returns each seed's
     summary, as :func:`lac.run.train.train` returns one."""
-    from lac.run.train import Bookkeeping, Run, make_sampler, open_run, previous_metadata, progress_bar
+    from lac.run.bookkeeping import Bookkeeping
+    from lac.run.train import Run, make_sampler, open_run, previous_metadata, progress_bar
 
     if cfg is None and not resume:
         raise UserError("train_seeds needs a config, or resume=True with the seeds' run directories")
