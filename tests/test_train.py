@@ -289,8 +289,9 @@ def _logged(run_dir):
 @pytest.mark.parametrize("preset", ["tiny", "fql+lac"])
 def test_fused_updates_train_the_same_run_bit_for_bit_and_resume_exactly(tmp_path, tiny_data_dir, preset):
     """updates_per_call K > 1 (lax.scan over K updates, K batches sampled at once) gives the K = 1 run exactly:
-    parameters, optimiser states, targets and every logged diagnostic; chunks stop at the log and checkpoint
-    steps (7 does not divide 10), and a fused run resumed from a checkpoint lands on the same state."""
+    parameters, optimiser states, targets and every logged diagnostic; calls stop at the log and checkpoint
+    steps (7 does not divide 10: 7 fused, then 3 single), and a fused run resumed from a checkpoint lands on the
+    same state."""
     small = dict(critic_width=32, critic_blocks=1, critic_sublayers=1, actor_hidden=(32, 32))
     small = {} if preset == "tiny" else small
 
@@ -300,7 +301,7 @@ def test_fused_updates_train_the_same_run_bit_for_bit_and_resume_exactly(tmp_pat
         return make_config(preset, **{**base, **kw})
 
     quiet = {"log": lambda *_: None}
-    train(cfg(), run_dir=tmp_path / "k1", **quiet)
+    train(cfg(updates_per_call=1), run_dir=tmp_path / "k1", **quiet)
     train(cfg(updates_per_call=7), run_dir=tmp_path / "k7", **quiet)
     others = ["k7"]
     if preset == "tiny":  # a fused run resumed with another K (the families' resume is tests/test_families.py's)
@@ -316,13 +317,16 @@ def test_fused_updates_train_the_same_run_bit_for_bit_and_resume_exactly(tmp_pat
         assert _logged(tmp_path / other) == _logged(tmp_path / "k1")
 
 
-def test_a_call_never_runs_past_a_log_evaluation_or_checkpoint_step():
+def test_a_call_runs_k_steps_where_they_fit_before_a_log_evaluation_or_checkpoint_else_one():
     from lac.run.train import steps_to_boundary
 
     assert steps_to_boundary(0, 100, 8, (10, 25)) == 8
-    assert steps_to_boundary(8, 100, 8, (10, 25)) == 2  # to the log at 10
-    assert steps_to_boundary(20, 100, 8, (10, 25)) == 5  # to the checkpoint at 25
-    assert steps_to_boundary(96, 100, 8, (1000,)) == 4  # to the run's end
+    assert steps_to_boundary(2, 100, 8, (10, 25)) == 8  # 2 + 8 = the log at 10
+    assert steps_to_boundary(8, 100, 8, (10, 25)) == 1  # 8 do not fit before the log at 10: one at a time
+    assert steps_to_boundary(20, 100, 4, (10, 25)) == 4  # 20 + 4 < the log at 30 and the checkpoint at 25
+    assert steps_to_boundary(22, 100, 4, (10, 25)) == 1  # 22 + 4 passes the checkpoint at 25
+    assert steps_to_boundary(96, 100, 8, (1000,)) == 1  # nor before the run's end
+    assert steps_to_boundary(92, 100, 8, (1000,)) == 8
     assert steps_to_boundary(5, 100, 1, (10,)) == 1
 
 

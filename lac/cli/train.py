@@ -45,6 +45,7 @@ UNSET_MEANS = {
     "data_dir": "$LAC_DATA_DIR or ~/.ogbench/data",
     "dataset": "none: OGBench's",
     "eval_env": "a Minari dataset's own, else none",
+    "updates_per_call": "8, measured on CPU",
     "v_min": "from --support",
     "v_max": "from --support",
 }

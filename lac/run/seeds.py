@@ -71,7 +71,7 @@ def train_seeds(
     opened = [open_run(None if resume else dataclasses.replace(cfg, seed=s), d, resume, None, None, settings)  # type: ignore[type-var]
               for s, d in zip(seeds, dirs)]  # fmt: skip
     cfgs = [c for c, _ in opened]
-    if cfgs[0].updates_per_call != 1 or cfgs[0].online_steps:
+    if cfgs[0].updates_per_call not in (None, 1) or cfgs[0].online_steps:
         raise UserError("--seeds trains offline with one update per call (updates_per_call 1, no online steps)")
     if [c.seed for c in cfgs] != list(seeds):
         raise UserError(f"the run directories hold seeds {[c.seed for c in cfgs]}, not {list(seeds)}")

@@ -11,7 +11,7 @@ import jax
 
 from lac import __version__
 from lac.algo.agent import LAC
-from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, Config, value_support
+from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, UPDATES_PER_CALL, Config, value_support
 from lac.data.dataset import NStepSampler
 from lac.data.loading import load_singletask
 from lac.data.names import parse
@@ -82,10 +82,11 @@ def load_config(run_dir: Path) -> Config:
 
 
 def steps_to_boundary(step: int, total: int, most: int, intervals: tuple[int, ...]) -> int:
-    """How many gradient steps the next call runs from ``step``: at most ``most``, and never past the run's end or
-    the next multiple of any of ``intervals`` (a log, evaluation or checkpoint sees the state at its step)."""
+    """How many gradient steps the next call runs from ``step``: ``most`` where that many fit before the run's end and
+    the next multiple of each of ``intervals`` (a log, evaluation or checkpoint sees the state at its step), else one
+    (so one fused program, of ``most`` steps, is ever compiled)."""
     ends = [total] + [(step // n + 1) * n for n in intervals]
-    return max(1, min(most, min(ends) - step))
+    return most if step + most <= min(ends) else 1
 
 
 def train(
@@ -148,8 +149,8 @@ def train(
 
 def _update_call(state, step: int, cfg: Config, book: Bookkeeping, sampler, updates, intervals, bar):
     """``(state, info, steps)``: the next call of the update from ``step`` on; offline, as many steps as reach the
-    next log, evaluation or checkpoint in one call (``updates_per_call`` at most); online, one environment step and
-    one gradient step on the mixed data."""
+    next log, evaluation or checkpoint in one call: K = ``updates_per_call`` (unset ``UPDATES_PER_CALL``) where K
+    steps fit before it, else one; online, one environment step and one gradient step on the mixed data."""
     update, fused = updates
     if step >= cfg.steps:  # online fine-tuning: one environment step, then one gradient step on both data
         if book.online is None and book.eval_episodes and not any(e["step"] == step for e in book.evals):
@@ -157,7 +158,8 @@ def _update_call(state, step: int, cfg: Config, book: Bookkeeping, sampler, upda
         book.online_phase().step(state)
         state, info = update(state, book.batches.sample())
         return state, info, 1
-    chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
+    k = cfg.updates_per_call or UPDATES_PER_CALL
+    chunk = steps_to_boundary(step, cfg.steps, k, intervals)
     if chunk == 1:
         state, info = update(state, sampler.sample())
     else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
