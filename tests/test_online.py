@@ -92,6 +92,24 @@ def test_a_buffer_smaller_than_one_episode_is_refused_by_name():
         fill(buffer, [(np.zeros((9, 3), np.float32), np.zeros((8, 2), np.float32), np.zeros(8, np.float32), False)])
 
 
+def test_a_zoo_entry_or_an_exported_policy_is_refused_with_what_to_fine_tune_instead(tmp_path):
+    """They keep the actor alone: the zoo's error gives the card's command that trains the run again."""
+    from runtime.zoo import ZooError, resolve
+
+    card = json.loads(resolve("zoo:scene-task1/lac-s").with_name("card.json").read_text())
+    for name in ("zoo:scene-task1/lac-s", resolve("zoo:scene-task1/lac-s")):
+        with pytest.raises(OnlineError, match="zoo entry: it ships the actor alone") as e:
+            finetune(name, 10, tmp_path / "out")
+        assert card["reproduce"] in str(e.value)
+    onnx = tmp_path / "policy.onnx"
+    onnx.write_bytes(b"not read")
+    with pytest.raises(OnlineError, match="exported policy: it holds the actor alone.*run directory it was exported"):
+        finetune(onnx, 10, tmp_path / "out")
+    with pytest.raises(ZooError, match="no zoo entry"):
+        finetune("zoo:scene-task1/nothing", 10, tmp_path / "out")
+    assert not (tmp_path / "out").exists()
+
+
 def test_the_buffer_round_trips_through_its_arrays():
     rng = np.random.default_rng(1)
     a = OnlineBuffer(50, 3, 2)

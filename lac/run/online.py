@@ -304,7 +304,7 @@ def finetune(
     from lac.run.bookkeeping import RunDirError
     from lac.run.train import load_config, train
 
-    src = Path(run_dir)
+    src = _finetunable(run_dir)
     cfg = load_config(src)
     if online_steps < 1:
         raise OnlineError("--online-steps must be >= 1")
@@ -336,3 +336,31 @@ def finetune(
     log(f"fine-tuning {src} (step {last}) online for {online_steps} steps in {out}")
     settings = {**(settings or {}), "online_steps": cfg.online_steps + online_steps}
     return train(run_dir=out, resume=True, settings=settings, log=log)
+
+
+def _finetunable(run_dir: str | Path) -> Path:
+    """``run_dir`` as a path, or an error that says why a zoo entry or an exported policy cannot be fine-tuned (they
+    keep the actor alone; fine-tuning continues the critic too) and how to get a run that can."""
+    import json
+
+    text = str(run_dir)
+    card = None
+    if text.startswith("zoo:"):
+        from runtime.zoo import resolve
+
+        card = resolve(text).with_name("card.json")  # (an unknown name: the zoo's error, naming its entries)
+    elif Path(text).is_file() or (Path(text) / "card.json").exists():
+        card = Path(text).with_name("card.json") if Path(text).is_file() else Path(text) / "card.json"
+        if not card.exists():
+            raise OnlineError(
+                f"{text} is an exported policy: it holds the actor alone, and fine-tuning continues the critic, the "
+                f"targets and the optimisers too. Fine-tune the run directory it was exported from"
+            )
+    if card is None:
+        return Path(run_dir)
+    command = json.loads(card.read_text()).get("reproduce")
+    raise OnlineError(
+        f"{text} is a zoo entry: it ships the actor alone (the critic was set aside after training), and fine-tuning "
+        f"continues the critic, the targets and the optimisers too. Train its run again, then fine-tune that"
+        + (f": {command}" if command else "")
+    )
