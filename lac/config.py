@@ -150,7 +150,7 @@ class Config:
     # ---- how the steps run
     updates_per_call: int | None = None
     """Gradient steps fused into one device call (lax.scan; batches sampled at once and uploaded once): on CPU the
-    same run bit for bit whatever the value. Unset: UPDATES_PER_CALL (8, measured on CPU; --seeds runs 1)."""
+    same run bit for bit whatever the value. Unset: UPDATES_PER_CALL (8, measured on CPU)."""
     # ---- online fine-tuning (after the offline steps)
     online_steps: int = 0
     """Environment steps of online fine-tuning after the offline steps, one gradient step each (lac finetune)."""

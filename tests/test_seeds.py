@@ -23,7 +23,8 @@ def test_seeds_are_parsed_as_ranges_and_lists():
 
 
 def test_vmapped_seeds_match_their_single_seed_runs_and_each_is_a_standard_run(tmp_path, tiny_data_dir):
-    """Each seed of a vmapped run matches the same seed trained alone within 1e-4 of each array's largest
+    """Each seed of a vmapped run (8 steps per call where they fit, as a single run) is bit for bit the vmapped run
+    of one step per call, and matches the same seed trained alone within 1e-4 of each array's largest
     magnitude (XLA gives a vmapped matmul another accumulation order than a single one, so not bit for bit; 30
     tiny steps measured 3.5e-6) and plays the same evaluation episodes; each seed's directory is an ordinary run
     (it resumes alone, and lac report reads the two as seeds of one configuration)."""
@@ -45,6 +46,13 @@ def test_vmapped_seeds_match_their_single_seed_runs_and_each_is_a_standard_run(t
     dirs = [tmp_path / f"v{s}" for s in (0, 1)]
     summaries = train_seeds(cfg, [0, 1], dirs, **quiet)
     assert [s["seed"] for s in summaries] == [0, 1] and all(s["steps"] == 20 for s in summaries)
+    # one update per call: the vmapped seeds bit for bit as fused (the default, 8 per call, where 8 steps fit)
+    train_seeds(dataclasses.replace(cfg, updates_per_call=1), [0, 1], [tmp_path / "k1-0", tmp_path / "k1-1"], **quiet)
+    for s in (0, 1):
+        _, a, _, _ = restore(tmp_path / f"k1-{s}", make_env=False)
+        _, b, _, _ = restore(tmp_path / f"v{s}", make_env=False)
+        for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     for s in (0, 1):
         _, a, _, _ = restore(tmp_path / f"single{s}", make_env=False)
         _, b, step, _ = restore(dirs[s], make_env=False)
@@ -64,9 +72,9 @@ def test_vmapped_seeds_match_their_single_seed_runs_and_each_is_a_standard_run(t
 
     groups = seed_means(collect([dirs[0], tmp_path / "single1"]))
     assert len(groups) == 1 and groups[0]["seeds"] == [0, 1]
-    with pytest.raises(UserError, match="one update per call"):
+    with pytest.raises(UserError, match="trains offline"):
         train_seeds(
-            make_config("tiny", env=ENV, data_dir=str(tiny_data_dir), updates_per_call=4),
+            make_config("tiny", env=ENV, data_dir=str(tiny_data_dir), online_steps=10),
             [0, 1],
             [tmp_path / "x0", tmp_path / "x1"],
             **quiet,

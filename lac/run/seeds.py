@@ -3,7 +3,8 @@
 Each seed keeps what a single-seed run has: its own initialisation, its own batch sampler (seeded by the seed),
 its own evaluation seeds, and its own standard run directory (config, logs, evaluations, checkpoints, summary),
 so each is resumable and reportable on its own, and ``lac report`` reads them as seeds of one configuration. One
-call of the vmapped update steps all of them; the dataset, the agent and the evaluation environment are shared.
+call of the vmapped update steps all of them (``updates_per_call`` steps of each, as a single run fuses them); the
+dataset, the agent and the evaluation environment are shared.
 """
 
 from __future__ import annotations
@@ -13,8 +14,9 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from lac.config import Config
+from lac.config import UPDATES_PER_CALL, Config
 from lac.core.errors import UserError
 
 
@@ -63,7 +65,7 @@ def train_seeds(
     step; ``cfg`` None; ``settings``: the ``RESUME_SETTINGS`` to change, e.g. ``steps``); returns each seed's
     summary, as :func:`lac.run.train.train` returns one."""
     from lac.run.bookkeeping import Bookkeeping
-    from lac.run.train import Run, make_sampler, open_run, previous_metadata, progress_bar
+    from lac.run.train import Run, make_sampler, open_run, previous_metadata, progress_bar, steps_to_boundary
 
     if cfg is None and not resume:
         raise UserError("train_seeds needs a config, or resume=True with the seeds' run directories")
@@ -71,8 +73,8 @@ def train_seeds(
     opened = [open_run(None if resume else dataclasses.replace(cfg, seed=s), d, resume, None, None, settings)  # type: ignore[type-var]
               for s, d in zip(seeds, dirs)]  # fmt: skip
     cfgs = [c for c, _ in opened]
-    if cfgs[0].updates_per_call not in (None, 1) or cfgs[0].online_steps:
-        raise UserError("--seeds trains offline with one update per call (updates_per_call 1, no online steps)")
+    if cfgs[0].online_steps:
+        raise UserError("--seeds trains offline (no online steps: fine-tune each seed's run on its own)")
     if [c.seed for c in cfgs] != list(seeds):
         raise UserError(f"the run directories hold seeds {[c.seed for c in cfgs]}, not {list(seeds)}")
     if len({dataclasses.replace(c, seed=0).to_json() for c in cfgs}) != 1:
@@ -97,6 +99,9 @@ def train_seeds(
         raise UserError(f"the seeds' runs stand at different steps {starts}: resume them one by one")
     c0 = cfgs[0]
     update = jax.jit(jax.vmap(agent.update), donate_argnums=(0,))
+    fused = jax.jit(lambda s, b: jax.lax.scan(jax.vmap(agent.update), s, b), donate_argnums=(0,))
+    k = c0.updates_per_call or UPDATES_PER_CALL
+    intervals = (c0.log_every, c0.checkpoint_every) + ((c0.eval_every,) if books[0].eval_episodes else ())
     state = _stack(states)
     bar = progress_bar(c0, starts[0])
     for book in books:
@@ -104,10 +109,16 @@ def train_seeds(
     step = starts[0]
     try:
         while step < c0.steps:
-            state, info = update(state, _stack([b.sampler.sample() for b in books]))
-            step += 1
+            chunk = steps_to_boundary(step, c0.steps, k, intervals)
+            if chunk == 1:
+                state, info = update(state, _stack([b.sampler.sample() for b in books]))
+            else:  # chunk steps of every seed in one call: batches [chunk, seed, ...], the last step's diagnostics
+                many = [b.sampler.sample_many(chunk) for b in books]
+                state, info = fused(state, {key: np.stack([m[key] for m in many], axis=1) for key in many[0]})
+                info = jax.tree_util.tree_map(lambda v: v[-1], info)
+            step += chunk
             if bar is not None:
-                bar.update(1)
+                bar.update(chunk)
             at_end = step == c0.steps
             logs, evals, saves = step % c0.log_every == 0, step % c0.eval_every == 0, step % c0.checkpoint_every == 0
             if logs or evals or saves or at_end:
