@@ -75,8 +75,9 @@ def add(sub) -> None:
         "--resume",
         default=None,
         metavar="RUN_DIR",
-        help="continue RUN_DIR from its latest checkpoint with its saved config; --steps may extend it, "
-        "and only evaluation, logging, checkpoint and data-location options may change",
+        help="continue RUN_DIR from its latest checkpoint with its saved config; --steps may extend it, and only "
+        "how the run goes may change: evaluation, logging, checkpoint and data-location options, --updates-per-call, "
+        "and the --online-* options (which fine-tune it online after its offline steps)",
     )
     p.add_argument(
         "--checkpoint",
