@@ -20,11 +20,6 @@ from lac.protocol import (
     env_key,
 )
 
-# The gradient steps of one call when updates_per_call is unset: on one core of the 2-core AMD EPYC, 8 fused steps ran
-# lac-s at 1.21x and td3bc at 1.09x the rate of one per call (benchmarks/update_step.py --fused 8; 16 gave 1.23x for
-# lac-s), with the same run bit for bit. Not measured on a GPU, where a lac-s step is launch-bound.
-UPDATES_PER_CALL = 8
-
 # What a resumed run may change: its length and its bookkeeping, never what it learns (evaluation draws
 # its own seeds, so the training stream stays bit-exact).
 RESUME_SETTINGS = (
@@ -148,9 +143,9 @@ class Config:
     """CAC: steps over which the noise levels grow 2 -> consistency_steps, restarting every so many (CAC's code: 50K
     per train() call); unset: the run's steps, fixed when it starts, so an extended run keeps its schedule."""
     # ---- how the steps run
-    updates_per_call: int | None = None
-    """Gradient steps fused into one device call (lax.scan; batches sampled at once and uploaded once): on CPU the
-    same run bit for bit whatever the value. Unset: UPDATES_PER_CALL (8, measured on CPU)."""
+    updates_per_call: int = 1
+    """Gradient steps fused into one device call (lax.scan; batches sampled at once and uploaded once): the same
+    steps, equal to one per call within float rounding (bit for bit at small sizes); meant for a GPU."""
     # ---- online fine-tuning (after the offline steps)
     online_steps: int = 0
     """Environment steps of online fine-tuning after the offline steps, one gradient step each (lac finetune)."""
@@ -221,10 +216,7 @@ class Config:
             ((self.v_min is None) == (self.v_max is None), "give both v_min and v_max, or neither"),
             (self.v_min is None or self.v_max is None or self.v_min < self.v_max, "v_min must be < v_max"),
             (self.eval_every >= 1 and self.log_every >= 1 and self.checkpoint_every >= 1, "intervals must be >= 1"),
-            (
-                (self.updates_per_call is None or self.updates_per_call >= 1) and self.eval_envs >= 1,
-                "updates_per_call and eval_envs must be >= 1",
-            ),
+            (self.updates_per_call >= 1 and self.eval_envs >= 1, "updates_per_call and eval_envs must be >= 1"),
             (self.online_steps >= 0 and self.online_noise >= 0, "online_steps and online_noise must be >= 0"),
             (self.online_buffer_size >= 2, "online_buffer_size must be >= 2"),
             (self.eval_episodes >= 0 and self.keep_checkpoints >= 1, "eval_episodes >= 0, keep_checkpoints >= 1"),

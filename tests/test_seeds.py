@@ -23,11 +23,11 @@ def test_seeds_are_parsed_as_ranges_and_lists():
 
 
 def test_vmapped_seeds_match_their_single_seed_runs_and_each_is_a_standard_run(tmp_path, tiny_data_dir):
-    """Each seed of a vmapped run (8 steps per call where they fit, as a single run) is bit for bit the vmapped run
-    of one step per call, and matches the same seed trained alone within 1e-4 of each array's largest
-    magnitude (XLA gives a vmapped matmul another accumulation order than a single one, so not bit for bit; 30
-    tiny steps measured 3.5e-6) and plays the same evaluation episodes; each seed's directory is an ordinary run
-    (it resumes alone, and lac report reads the two as seeds of one configuration)."""
+    """Each seed of a vmapped run (also at 8 steps per call, bit for bit at this size) matches the same seed
+    trained alone within 1e-4 of each array's largest magnitude (XLA gives a vmapped matmul another accumulation
+    order than a single one, so not bit for bit; 30 tiny steps measured 3.5e-6) and plays the same evaluation
+    episodes; each seed's directory is an ordinary run (it resumes alone, and lac report reads the two as seeds of
+    one configuration)."""
     cfg = make_config(
         "tiny",
         env=ENV,
@@ -46,10 +46,10 @@ def test_vmapped_seeds_match_their_single_seed_runs_and_each_is_a_standard_run(t
     dirs = [tmp_path / f"v{s}" for s in (0, 1)]
     summaries = train_seeds(cfg, [0, 1], dirs, **quiet)
     assert [s["seed"] for s in summaries] == [0, 1] and all(s["steps"] == 20 for s in summaries)
-    # one update per call: the vmapped seeds bit for bit as fused (the default, 8 per call, where 8 steps fit)
-    train_seeds(dataclasses.replace(cfg, updates_per_call=1), [0, 1], [tmp_path / "k1-0", tmp_path / "k1-1"], **quiet)
+    # 8 steps of every seed per call (where 8 fit): the vmapped seeds of one step per call, bit for bit at this size
+    train_seeds(dataclasses.replace(cfg, updates_per_call=8), [0, 1], [tmp_path / "k8-0", tmp_path / "k8-1"], **quiet)
     for s in (0, 1):
-        _, a, _, _ = restore(tmp_path / f"k1-{s}", make_env=False)
+        _, a, _, _ = restore(tmp_path / f"k8-{s}", make_env=False)
         _, b, _, _ = restore(tmp_path / f"v{s}", make_env=False)
         for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -317,6 +317,28 @@ def test_fused_updates_train_the_same_run_bit_for_bit_and_resume_exactly(tmp_pat
         assert _logged(tmp_path / other) == _logged(tmp_path / "k1")
 
 
+def test_fused_updates_at_batch_256_stay_within_float_rounding_of_one_per_call(tmp_path, tiny_data_dir):
+    """Where XLA compiles the K steps as one program it may order a sum another way: at batch 256 the tiny run's
+    state after 24 steps (3 calls of 8) is not the K = 1 run's bit for bit (105 of its 118 arrays differ), but
+    within 1e-4 of each array's scale (measured: 5e-6), and the logged losses agree to 1e-4 relative. Two fused runs are
+    identical (a run is reproducible at its K)."""
+    base = dict(env=ENV, data_dir=str(tiny_data_dir), steps=24, eval_episodes=0, log_every=8, checkpoint_every=24,
+                progress=False, batch_size=256)  # fmt: skip
+    quiet = {"log": lambda *_: None}
+    for name, k in (("k1", 1), ("k8", 8), ("k8b", 8)):
+        train(make_config("tiny", updates_per_call=k, **base), run_dir=tmp_path / name, **quiet)
+    states = [leaves(restore(tmp_path / n, make_env=False)[1]) for n in ("k1", "k8", "k8b")]
+    for x, y in zip(states[1], states[2]):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(states[0], states[1]):
+        x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+        assert np.max(np.abs(x - y), initial=0.0) <= 1e-4 * (np.max(np.abs(x), initial=0.0) + 1e-6)
+    for a, b in zip(_logged(tmp_path / "k1"), _logged(tmp_path / "k8")):
+        assert a["step"] == b["step"]
+        for key in ("critic_loss", "actor_loss", "q_mean"):
+            assert abs(a[key] - b[key]) <= 1e-4 * max(1.0, abs(a[key])), key
+
+
 def test_a_call_runs_k_steps_where_they_fit_before_a_log_evaluation_or_checkpoint_else_one():
     from lac.run.train import steps_to_boundary
 

@@ -278,7 +278,8 @@ class LAC:
 
     def fused_update(self, state: TrainState, batches) -> tuple[TrainState, dict]:
         """``update`` for each of the stacked ``batches`` in turn, in one call (``lax.scan``); every step's
-        diagnostics, stacked."""
+        diagnostics, stacked. The same steps, but XLA compiles them as one program and may order a sum another way:
+        on CPU the run equals the K = 1 run bit for bit at small sizes and within float rounding otherwise."""
         return jax.lax.scan(self.update, state, batches)
 
     def jit_fused_update(self):

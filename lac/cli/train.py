@@ -12,9 +12,7 @@ def _config_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | Non
     import dataclasses
     import typing
 
-    from lac.config import UPDATES_PER_CALL, Config, field_help
-
-    unset_means = {**UNSET_MEANS, "updates_per_call": f"{UPDATES_PER_CALL}, measured on CPU"}
+    from lac.config import Config, field_help
 
     hints, help_text = typing.get_type_hints(Config), field_help()
     for f in dataclasses.fields(Config):
@@ -35,7 +33,7 @@ def _config_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | Non
             base = next((a for a in args if a is not type(None)), t) if args else t
             kw["type"] = base
         default = f.default if f.default is not dataclasses.MISSING else None
-        unset = unset_means.get(f.name, "per-env")
+        unset = UNSET_MEANS.get(f.name, "per-env")
         text = help_text.get(f.name, "")
         kw["help"] = f"{text + ' ' if text else ''}(default: {unset if default is None else default}, or the preset's)"
         parser.add_argument(flag, **kw)

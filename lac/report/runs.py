@@ -25,7 +25,7 @@ def _preset_config(cfg: Config) -> Config:
 def reproduce_command(cfg: Config, run_dir: Path) -> str:
     """The ``lac train`` command that recreates a run: the preset plus every field that differs from it."""
     base = _preset_config(cfg)
-    skip = {"preset", "progress", "updates_per_call"}  # (steps fused per call: on CPU the same run whatever it is)
+    skip = {"preset", "progress"}
     parts = [f"lac train --preset {cfg.preset}", f"--env {cfg.env}"]
     for f in dataclasses.fields(Config):
         if f.name in skip or f.name == "env":

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lac.config import UPDATES_PER_CALL, Config
+from lac.config import Config
 from lac.core.errors import UserError
 
 
@@ -100,7 +100,7 @@ def train_seeds(
     c0 = cfgs[0]
     update = jax.jit(jax.vmap(agent.update), donate_argnums=(0,))
     fused = jax.jit(lambda s, b: jax.lax.scan(jax.vmap(agent.update), s, b), donate_argnums=(0,))
-    k = c0.updates_per_call or UPDATES_PER_CALL
+    k = c0.updates_per_call
     intervals = (c0.log_every, c0.checkpoint_every) + ((c0.eval_every,) if books[0].eval_episodes else ())
     state = _stack(states)
     bar = progress_bar(c0, starts[0])

@@ -11,7 +11,7 @@ import jax
 
 from lac import __version__
 from lac.algo.agent import LAC
-from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, UPDATES_PER_CALL, Config, value_support
+from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, Config, value_support
 from lac.data.dataset import NStepSampler
 from lac.data.loading import load_singletask
 from lac.data.names import parse
@@ -149,7 +149,7 @@ def train(
 
 def _update_call(state, step: int, cfg: Config, book: Bookkeeping, sampler, updates, intervals, bar):
     """``(state, info, steps)``: the next call of the update from ``step`` on; offline, as many steps as reach the
-    next log, evaluation or checkpoint in one call: K = ``updates_per_call`` (unset ``UPDATES_PER_CALL``) where K
+    next log, evaluation or checkpoint in one call: K = ``updates_per_call`` where K
     steps fit before it, else one; online, one environment step and one gradient step on the mixed data."""
     update, fused = updates
     if step >= cfg.steps:  # online fine-tuning: one environment step, then one gradient step on both data
@@ -158,8 +158,7 @@ def _update_call(state, step: int, cfg: Config, book: Bookkeeping, sampler, upda
         book.online_phase().step(state)
         state, info = update(state, book.batches.sample())
         return state, info, 1
-    k = cfg.updates_per_call or UPDATES_PER_CALL
-    chunk = steps_to_boundary(step, cfg.steps, k, intervals)
+    chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
     if chunk == 1:
         state, info = update(state, sampler.sample())
     else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
