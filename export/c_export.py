@@ -69,8 +69,9 @@ def _source(
         return _Reference(
             source.read_bytes(), meta, engine.run, f"onnxruntime on {source.name}", obs, how, calibration, None
         )
-    a = _restore_actor(source, checkpoint_file, None, ExportOptions(parity_n=parity_n))  # (restored once)
-    model, meta = _artifact(a, "onnx", ExportOptions(parity_n=parity_n), opset, None, f"onnx export of {source}")
+    gate = ExportOptions(parity_n=parity_n)  # the float ONNX graph's own gate
+    a = _restore_actor(source, checkpoint_file, None, gate)  # (the run is restored once)
+    model, meta = _artifact(a, "onnx", gate, opset, None, f"onnx export of {source}")
     low, high = np.asarray(a.obs_space["low"], float), np.asarray(a.obs_space["high"], float)
     calibration = _int8_calibration(a.dataset_obs, low, high)
     return _Reference(model, meta, a.reference, "jax", a.obs, a.obs_source, calibration, source)

@@ -343,21 +343,22 @@ def _finetunable(run_dir: str | Path) -> Path:
     keep the actor alone; fine-tuning continues the critic too) and how to get a run that can."""
     import json
 
-    text = str(run_dir)
-    card = None
+    text, path = str(run_dir), Path(run_dir)
     if text.startswith("zoo:"):
         from runtime.zoo import resolve
 
         card = resolve(text).with_name("card.json")  # (an unknown name: the zoo's error, naming its entries)
-    elif Path(text).is_file() or (Path(text) / "card.json").exists():
-        card = Path(text).with_name("card.json") if Path(text).is_file() else Path(text) / "card.json"
+    elif path.is_file():
+        card = path.with_name("card.json")
         if not card.exists():
             raise OnlineError(
                 f"{text} is an exported policy: it holds the actor alone, and fine-tuning continues the critic, the "
                 f"targets and the optimisers too. Fine-tune the run directory it was exported from"
             )
-    if card is None:
-        return Path(run_dir)
+    elif (path / "card.json").exists():
+        card = path / "card.json"
+    else:
+        return path
     command = json.loads(card.read_text()).get("reproduce")
     raise OnlineError(
         f"{text} is a zoo entry: it ships the actor alone (the critic was set aside after training), and fine-tuning "
