@@ -15,7 +15,7 @@ plugins:
           paths: ["."]
           options:
             show_source: false
-            docstring_style: sphinx
+            docstring_style: google
             show_root_heading: true
             members_order: source
 markdown_extensions:

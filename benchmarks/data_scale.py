@@ -51,7 +51,7 @@ def write_synthetic(data_dir: Path, rows: int) -> tuple[str, int]:
     from lac.core.atomic import atomic_write_text
     from lac.data import cache
     from lac.data.names import parse, shard_files
-    from runtime.integrity import sha256_file
+    from lac.runtime.integrity import sha256_file
 
     scale = "-100m" if rows >= 100_000_000 else "-10m" if rows >= 10_000_000 else ""
     name = parse(f"puzzle-3x3-play{scale}-{TASK}")

@@ -35,16 +35,16 @@ OBS = 55  # puzzle-3x3
 
 
 def reference_onnx(inputs: int, hidden: tuple) -> bytes:
-    from export.reference_actors import ReferenceSpec, build, to_onnx_bytes
+    from lac.export.reference_actors import ReferenceSpec, build, to_onnx_bytes
 
     fn, example = build(ReferenceSpec("x", "x", "deterministic", hidden=hidden), inputs, ACT)
     return to_onnx_bytes(fn, example)
 
 
 def measure(model: bytes, precision: str, block: int, work: Path) -> dict:
-    from export.c_actor import generate
-    from export.edge import build, parse_actions, run, sizes
-    from export.onnx_graph import read_graph
+    from lac.export.c_actor import generate
+    from lac.export.edge import build, parse_actions, run, sizes
+    from lac.export.onnx_graph import read_graph
 
     work.mkdir(parents=True, exist_ok=True)
     # the int8 actor is calibrated on observations (untrained weights, normal draws: counts depend on shape)
@@ -71,7 +71,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clock-mhz", type=float, default=168.0)
     args = ap.parse_args()
-    from export.edge import missing
+    from lac.export.edge import missing
 
     need = missing("cortex-m4")
     if need:

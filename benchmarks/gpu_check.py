@@ -127,10 +127,10 @@ def synthetic_trajectories(path: Path, rows: int) -> None:
 
 def real_run(out: Path, tiny: bool) -> dict:
     import lac
-    from export.artifact import export_policy
     from lac.config import make_config
+    from lac.export.artifact import export_policy
     from lac.run.train import train
-    from runtime.latency import Protocol, summarize, time_calls
+    from lac.runtime.latency import Protocol, summarize, time_calls
 
     data = out / "synthetic_pendulum.npz"
     synthetic_trajectories(data, 2_000 if tiny else 100_000)

@@ -15,7 +15,7 @@ Rows, all on the same observation and machine, medians over blocks of calls take
 - ``weights streamed``: one multiply-add pass over as many floats as the weights, from cache, in C (the
   memory floor of a call: every weight is read once);
 - ``native: ...`` / ``onnxruntime: ...`` / ``litert: ...``: each engine's call with no checks, as ``lac bench
-  latency`` times it (``runtime.latency``'s runners; ONNX Runtime's is the public ``session.run``, slower
+  latency`` times it (``lac.runtime.latency``'s runners; ONNX Runtime's is the public ``session.run``, slower
   than the IO binding ``Policy.act`` uses);
 - ``act ...``: ``Policy.act`` with every input check, on each backend; ``(alone)``: the native backend's calls
   interleaved only with each other, so no other engine evicts the actor's weights between blocks.
@@ -115,7 +115,7 @@ def compilers() -> list[str]:
 
 def fma_gmacs(cc: str) -> float:
     """This CPU's float32 multiply-add throughput (GMAC/s) as ``cc -O3`` with the native flags reaches it."""
-    from runtime.native import native_flags
+    from lac.runtime.native import native_flags
 
     with tempfile.TemporaryDirectory(prefix="lac-fma-") as d:
         src, exe = Path(d) / "fma.c", Path(d) / "fma"
@@ -128,14 +128,14 @@ def fma_gmacs(cc: str) -> float:
 def c_loop(c_path: Path, floats: int, rounds: int = 400, cc: str | None = None) -> tuple[float, float, float]:
     """(median us per lac_act call, min, median us to read ``floats`` floats) from a C program built by ``cc``
     (default: the native backend's compiler) with the native backend's flags."""
-    from runtime.native import find_compiler, native_flags
+    from lac.runtime.native import find_compiler, native_flags
 
     cc = cc or find_compiler()
     with tempfile.TemporaryDirectory(prefix="lac-cloop-") as d:
         main = Path(d) / "loop.c"
         main.write_text(C_LOOP % {"header": c_path.with_suffix(".h").name, "floats": floats, "rounds": rounds})
         exe = Path(d) / "loop"
-        # the native backend's flags (runtime.native), as an executable
+        # the native backend's flags (lac.runtime.native), as an executable
         subprocess.run(
             [
                 cc,
@@ -157,11 +157,11 @@ def c_loop(c_path: Path, floats: int, rounds: int = 400, cc: str | None = None) 
 
 
 def tiny_run(root: Path) -> Path:
-    from export.artifact import export_policy
-    from export.c_export import export_c
-    from export.gate import ExportOptions
     from lac.config import make_config
     from lac.data.generate import generate
+    from lac.export.artifact import export_policy
+    from lac.export.c_export import export_c
+    from lac.export.gate import ExportOptions
     from lac.run.train import train
 
     data = root / "data"
@@ -193,7 +193,7 @@ def main() -> None:
     ap.add_argument("--iters", type=int, default=20000)
     args = ap.parse_args()
     import lac
-    from runtime.latency import machine_info, native_runner, onnx_runner, tflite_runner
+    from lac.runtime.latency import machine_info, native_runner, onnx_runner, tflite_runner
 
     tmp = None
     if args.run_dir is None:

@@ -1,7 +1,7 @@
 """LAC: Light Actor, deep Critic.
 
 ``import lac`` is cheap and JAX-free: the deployment entry point `lac.load` comes from the
-``runtime`` package, and the training side is imported only when its modules are used.
+``lac.runtime`` subpackage, and the training side is imported only when its modules are used.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ if TYPE_CHECKING:
     from typing import Any
 
     from lac.config import Config, make_config
-    from runtime.policy import Policy
+    from lac.runtime.policy import Policy
 
 
 def _version() -> str:
@@ -30,17 +30,31 @@ __version__ = _version()
 
 
 def load(path: str | os.PathLike[str], backend: str = "auto", threads: int = 1, **kwargs: Any) -> Policy:
-    """Load an exported LAC policy (``.onnx``, ``.tflite`` or a run directory); see `runtime.load`."""
-    from runtime.policy import load as _load
+    """Load an exported LAC policy: ``policy = lac.load(path); policy.act(obs)``.
+
+    Args:
+        path: A ``.onnx``, ``.tflite`` or C artifact, a run directory, or ``zoo:<env-task>/<preset>``.
+        backend: ``auto`` (by file type), ``onnxruntime``, ``litert`` or ``native``.
+        threads: Intra-op threads of the engine.
+        **kwargs: ``allow_nonfinite``, ``verify``, ``seed`` and ``providers``, as
+            [`lac.runtime.policy.load`][lac.runtime.policy.load] takes them.
+
+    Returns:
+        The [`Policy`][lac.runtime.policy.Policy].
+
+    Raises:
+        LoadError: The artifact cannot be served, or is not what it says it is.
+    """
+    from lac.runtime.policy import load as _load
 
     return _load(path, backend=backend, threads=threads, **kwargs)
 
 
 def __getattr__(name: str) -> Any:
     if name in ("LoadError", "Policy"):  # the runtime's, imported on first use
-        import runtime.policy
+        import lac.runtime.policy
 
-        return getattr(runtime.policy, name)
+        return getattr(lac.runtime.policy, name)
     if name in ("Config", "make_config"):  # the training configuration (lac.config), imported on first use
         import lac.config
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from lac.core.errors import UserError
-from runtime.latency import Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner, time_calls
+from lac.runtime.latency import Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner, time_calls
 
 BACKENDS = ("onnxruntime", "tflite", "native", "jax")
 FORMAT_BACKEND = {"onnx": "onnxruntime", "tflite": "tflite", "c": "native"}
@@ -205,7 +205,7 @@ def run_latency(
     log=print,
 ) -> dict:
     """Measure every (graph, backend) pair; return the results document (JSON-able)."""
-    from export import reference_actors as ref
+    from lac.export import reference_actors as ref
 
     protocol.validate()
     for b in backends:
@@ -319,7 +319,7 @@ def _native_reference(model: bytes, inputs):
     (a generative one: it takes noise, and its sampling loop uses operators beyond the deterministic set)."""
     import tempfile
 
-    from export.c_actor import CExportError, generate
+    from lac.export.c_actor import CExportError, generate
 
     if len(inputs) > 1:
         return None

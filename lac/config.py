@@ -48,13 +48,17 @@ ONLINE_SETTINGS = ("online_steps", "online_noise", "online_buffer_size", "online
 INFERENCE_SETTINGS = ("num_samples", "consistency_sample_steps")
 
 # The trackers a run can log to beside its own records (lac.run.tracking writes them).
-TRACKERS = ("tensorboard",)
+TRACKERS = ("tensorboard", "wandb")
 
 
 @dataclass
 class Config:
     """Every ablation of the paper is a field. ``None`` means "the per-environment default". Each field's
-    docstring is its help text (``lac train --help``; `field_help`)."""
+    docstring is its help text (``lac train --help``; ``field_help``).
+
+    Build one with [`make_config`][lac.config.make_config] (a preset and overrides, resolved and validated);
+    ``Config(...)`` directly leaves the per-environment defaults unfilled until [`resolve`][lac.config.resolve].
+    """
 
     # ---- what to train on
     env: str = "puzzle-3x3-play-singletask-task1-v0"
@@ -180,9 +184,19 @@ class Config:
     """Show a progress bar."""
     log_to: str = ""
     """Trackers to log to beside metrics.jsonl and eval.jsonl, at the same steps: tensorboard (RUN_DIR/tensorboard;
-    the tensorboard extra). Empty: none."""
+    the tensorboard extra), wandb (RUN_DIR/wandb, online where logged in, else offline; the wandb extra), or both
+    comma-separated. Empty: none."""
 
     def validate(self) -> Config:
+        """Check every field and their combinations.
+
+        Returns:
+            This config, unchanged.
+
+        Raises:
+            ConfigError: A value of the wrong type or out of range, an unknown environment or dataset, or fields
+                that contradict each other; the message names the field.
+        """
         from lac.data.names import parse
         from lac.data.own import check_source
 
@@ -243,6 +257,8 @@ class Config:
         return self.steps + self.online_steps
 
     def to_json(self) -> str:
+        """The config as the JSON a run directory's ``config.json`` holds (read back by
+        [`from_dict`][lac.config.Config.from_dict])."""
         return json.dumps(dataclasses.asdict(self), indent=2)
 
     def _check_types(self) -> None:
@@ -284,6 +300,17 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict) -> Config:
+        """A config from a dict of its fields (a run's ``config.json``), not yet resolved.
+
+        Args:
+            d: Field names to values; absent fields keep their defaults.
+
+        Returns:
+            The config; [`resolve`][lac.config.resolve] fills its per-environment defaults and validates it.
+
+        Raises:
+            ConfigError: A name that is not a field.
+        """
         names = {f.name for f in fields(cls)}
         unknown = set(d) - names
         if unknown:
@@ -381,7 +408,22 @@ def field_help() -> dict[str, str]:
 
 
 def make_config(preset: str = "lac-s", **overrides: Any) -> Config:
-    """A config from a preset, then explicit overrides; per-env defaults fill ``gamma``/``alpha``."""
+    """A config from a preset, then explicit overrides; per-environment defaults fill the rest.
+
+    Args:
+        preset: One of ``PRESETS`` (``lac-s``, ``lac-l``, a baseline such as ``fql``, or a family on the LAC
+            critic such as ``fql+lac``).
+        **overrides: Config fields to set, e.g. ``env="scene-play-singletask-task1-v0", steps=20000``; a ``None``
+            leaves the preset's value (or the per-environment default).
+
+    Returns:
+        The resolved config: ``gamma``, ``alpha`` and the other per-environment values filled (Table 6 and the
+        baselines' own values, ``lac.protocol``), every field validated.
+
+    Raises:
+        ConfigError: An unknown preset or field, or a value [`Config.validate`][lac.config.Config.validate]
+            refuses.
+    """
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     values = dict(PRESETS[preset])
@@ -402,7 +444,17 @@ def make_config(preset: str = "lac-s", **overrides: Any) -> Config:
 
 
 def resolve(cfg: Config) -> Config:
-    """Fill per-environment defaults and validate."""
+    """Fill a config's per-environment defaults and validate it.
+
+    Args:
+        cfg: A config whose ``gamma``, ``alpha``, ``alpha_critic`` or ``expectile`` may be ``None``.
+
+    Returns:
+        A copy with each ``None`` replaced by the environment's value for the config's family.
+
+    Raises:
+        ConfigError: An unknown environment, or a value [`Config.validate`][lac.config.Config.validate] refuses.
+    """
     env_family(cfg.env, cfg.dataset)  # an unknown environment fails here, by name
     cfg._check_types()  # and a value of the wrong type, or not among a choice field's, before any default is read
     return dataclasses.replace(

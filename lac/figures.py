@@ -10,7 +10,7 @@ import numpy as np
 
 from lac.bench import plot, run_latency
 from lac.core.errors import UserError
-from runtime.latency import Protocol, onnx_runner, summarize, time_calls
+from lac.runtime.latency import Protocol, onnx_runner, summarize, time_calls
 
 
 def figure1_from_runs(
@@ -28,7 +28,7 @@ def figure1_from_runs(
     from lac.core.atomic import atomic_write_text
     from lac.data.names import parse
     from lac.report.sweep import seed_stats
-    from runtime.zoo import ZooError, resolve
+    from lac.runtime.zoo import ZooError, resolve
 
     groups: dict[str, list[dict]] = {}
     for r in rows:
@@ -80,7 +80,7 @@ def actor_latencies(
     runs, its trained artifact where a run has ``policy.onnx`` (or its preset's zoo entry), else an untrained
     deterministic graph of the same shape (a deterministic actor's latency depends on its shape, not its
     weights); each says which it is."""
-    from export import reference_actors as ref
+    from lac.export import reference_actors as ref
     from lac.report.scaling import actor_points
 
     out = {}
@@ -109,7 +109,7 @@ def actor_latencies(
 def _zoo_artifact(row: dict) -> Path | None:
     """The zoo's artifact of a run's task and preset when the run is the preset as it is (no overrides)."""
     from lac.data.names import parse
-    from runtime.zoo import ZooError, resolve
+    from lac.runtime.zoo import ZooError, resolve
 
     if row["method"] != row["preset"]:
         return None

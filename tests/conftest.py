@@ -64,8 +64,8 @@ def tiny_data_dir(tmp_path_factory):
 @pytest.fixture(scope="session")
 def exported_runs(tiny_data_dir, tmp_path_factory):
     """Two runs trained a few steps on tiny data, with LAC-S- and LAC-L-shaped actors, exported to both formats."""
-    from export.artifact import export_policy
     from lac.config import make_config
+    from lac.export.artifact import export_policy
     from lac.run.train import train
 
     root = tmp_path_factory.mktemp("runs")
@@ -94,8 +94,8 @@ def exported_runs(tiny_data_dir, tmp_path_factory):
 @pytest.fixture(scope="session")
 def c_exports(exported_runs, tmp_path_factory):
     """The LAC-S run's actor as C: float32 and int8 (gate of one episode), in a directory of their own."""
-    from export.c_export import export_c
-    from export.gate import ExportOptions
+    from lac.export.c_export import export_c
+    from lac.export.gate import ExportOptions
 
     d = tmp_path_factory.mktemp("c-actor")
     run_dir = exported_runs["lac-s"]["run_dir"]
@@ -108,9 +108,9 @@ def c_exports(exported_runs, tmp_path_factory):
 def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
     """Every kind of artifact the runtime serves: float/int8 x ONNX/TFLite (LAC-S), a generative family's
     ONNX and TFLite (FQL), and the C actor (float32 and int8) on the native backend."""
-    from export.artifact import export_policy
-    from export.gate import ExportOptions
     from lac.config import make_config
+    from lac.export.artifact import export_policy
+    from lac.export.gate import ExportOptions
     from lac.run.train import train
 
     run_dir = exported_runs["lac-s"]["run_dir"]

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 import lac
-from export import c_actor, c_float
-from export.c_actor import CExportError, generate
-from export.edge import build, missing, parse_actions, run, sizes
+from lac.export import c_actor, c_float
+from lac.export.c_actor import CExportError, generate
+from lac.export.edge import build, missing, parse_actions, run, sizes
 from lac.run.train import restore
-from runtime.integrity import seal_c
-from runtime.policy import LoadError
+from lac.runtime.integrity import seal_c
+from lac.runtime.policy import LoadError
 
 
 def jax_actor(run_dir):
@@ -45,7 +45,7 @@ def _native(model, tmp_path, name="g"):
     """``call(x) -> (y, refused)`` on the generated C of ``model``, compiled as the native backend compiles it."""
     import ctypes
 
-    from runtime.native import build as build_lib
+    from lac.runtime.native import build as build_lib
 
     src, hdr, info = generate(model, f"{name}.h", {})
     (tmp_path / f"{name}.c").write_text(src)
@@ -205,8 +205,8 @@ def test_the_c_export_of_a_run_passes_its_gate_and_compiles_clean(c_exports, tmp
 
 
 def test_the_c_export_from_an_onnx_file_and_a_wrong_one_is_refused(exported_runs, tmp_path, monkeypatch):
-    from export import c_export
-    from export.artifact import ParityError
+    from lac.export import c_export
+    from lac.export.artifact import ParityError
 
     onnx = exported_runs["lac-s"]["onnx"]
     _, meta = c_export.export_c(onnx, out=tmp_path / "from_onnx.c")
@@ -270,8 +270,8 @@ def test_the_int8_c_actor_computes_exactly_the_integers_of_its_numpy_emulation(t
     (-O2, no -march) and with the host's SIMD path (AVX2 here); only tanh's float approximation differs."""
     import ctypes
 
-    from export import c_int8
-    from export.onnx_graph import read_graph
+    from lac.export import c_int8
+    from lac.export.onnx_graph import read_graph
 
     rng = np.random.default_rng(3)
     model = _chain_model(rng)
@@ -390,7 +390,7 @@ def test_lac_load_serves_the_c_actor_like_any_artifact(c_exports, exported_runs,
     libs = sorted((tmp_path / "cache").glob("*.so"))
     assert len(libs) == 1
     # the compiler: with gcc and clang both at hand, the faster build on this CPU, both timings in the record
-    from runtime.native import compilers
+    from lac.runtime.native import compilers
 
     record = json.loads(libs[0].with_name(libs[0].name + ".json").read_text())
     if len(compilers()) >= 2:
@@ -462,7 +462,7 @@ def test_a_tampered_c_actor_or_library_is_refused(c_exports, tmp_path, monkeypat
     record = json.loads((lib.parent / (lib.name + ".json")).read_text())
     assert record["format"] == "lac-native" and record["source_sha256"] and record["source_verified"]
     # a -march=native library from another CPU is refused (it could stop on an illegal instruction)
-    from runtime.integrity import seal_json
+    from lac.runtime.integrity import seal_json
 
     other = {k: v for k, v in record.items() if k != "description_sha256"}
     other["cpu"] = "0" * 16
@@ -512,8 +512,8 @@ def test_the_cli_exports_c_and_evaluates_it(exported_runs, tmp_path, monkeypatch
 def test_the_c_export_builds_its_final_file_with_the_compiler_that_gated_it(exported_runs, tmp_path, monkeypatch):
     # gcc and clang may round an actor's sums differently in the last bit, and the compiler chosen by timing can
     # change between two builds of the same actor: the final build must use the compiler of the build it gated.
-    import runtime.native as native
-    from export import c_export
+    import lac.runtime.native as native
+    from lac.export import c_export
 
     found = native.compilers()
     if len(found) < 2:
@@ -539,8 +539,8 @@ def test_the_c_export_builds_its_final_file_with_the_compiler_that_gated_it(expo
 
 
 def test_the_fastcall_path_acts_as_the_ctypes_path_and_its_build_is_checked(c_exports, tmp_path, monkeypatch):
-    import runtime.native as native
-    from runtime import fastcall
+    import lac.runtime.native as native
+    from lac.runtime import fastcall
 
     cc = native.find_compiler()
     monkeypatch.setattr(fastcall, "_LOADED", {})
@@ -589,9 +589,9 @@ def test_the_fastcall_path_acts_as_the_ctypes_path_and_its_build_is_checked(c_ex
 
 
 def test_the_export_target_sets_the_block_and_c_block_overrides_it():
-    from export.c_actor import TARGET_BLOCK
     from lac.cli.act import TARGETS, c_block
     from lac.cli.main import build_parser
+    from lac.export.c_actor import TARGET_BLOCK
 
     assert tuple(sorted(TARGET_BLOCK)) == TARGETS
     parse = build_parser().parse_args

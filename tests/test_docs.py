@@ -65,12 +65,84 @@ def test_the_docs_site_builds_strictly(tmp_path):
         for m in re.finditer(r":(?:func|meth|mod|class|attr|data|obj|exc):(?:`|&#x60;|<code>)", page.read_text())
     ]
     assert not raw, raw[:10]
+    # Google-style sections render as tables, and cross-references as links to the objects' anchors
+    runtime = (tmp_path / "site" / "api" / "runtime" / "index.html").read_text()
+    assert "Parameters:" in runtime and "Raises:" in runtime and "Returns:" in runtime
+    assert 'href="#lac.runtime.policy.Policy"' in runtime  # [`Policy`][lac.runtime.policy.Policy] in load's Returns
+
+
+def _public_api():
+    """The functions of the public API whose docstrings are the reference (docs/api/): lac.load, Policy, the
+    configuration, export, training and sweeps."""
+    import lac
+    from lac.config import Config, make_config, resolve
+    from lac.export.artifact import export_policy
+    from lac.export.c_export import export_c
+    from lac.run.train import restore, train
+    from lac.runtime.policy import Policy, load
+    from lac.sweep.engine import run_sweep
+
+    return [
+        lac.load,
+        load,
+        Policy.act,
+        Policy.predict,
+        Policy.reseed,
+        make_config,
+        resolve,
+        Config.from_dict,
+        Config.validate,
+        export_policy,
+        export_c,
+        train,
+        restore,
+        run_sweep,
+    ]
+
+
+# the functions that raise on a user's input (the others take what the ones above have checked)
+_RAISES = {
+    "load",
+    "act",
+    "make_config",
+    "resolve",
+    "from_dict",
+    "validate",
+    "export_policy",
+    "export_c",
+    "train",
+    "restore",
+    "run_sweep",
+}
+
+
+def test_every_public_function_documents_its_arguments_return_and_errors():
+    """Args (every parameter by name), Returns (unless it returns None) and Raises (where it refuses input), in
+    the Google style mkdocstrings renders as tables."""
+    import inspect
+    import re
+
+    for f in _public_api():
+        doc = inspect.getdoc(f) or ""
+        where = f.__qualname__
+        sections = re.findall(r"^(Args|Returns|Raises|Attributes):$", doc, re.M)
+        params = [p for p in inspect.signature(f).parameters.values() if p.name not in ("self", "cls")]
+        if params:
+            assert "Args" in sections, f"{where}: no Args section"
+            args = doc.split("Args:", 1)[1].split("\n\n", 1)[0]
+            for p in params:
+                star = "**" if p.kind is p.VAR_KEYWORD else "*" if p.kind is p.VAR_POSITIONAL else ""
+                assert re.search(rf"^    {re.escape(star + p.name)}:", args, re.M), f"{where}: {p.name} undocumented"
+        if inspect.signature(f).return_annotation not in (None, "None"):
+            assert "Returns" in sections, f"{where}: no Returns section"
+        if f.__name__ in _RAISES:
+            assert "Raises" in sections, f"{where}: no Raises section"
 
 
 # --- the docs' links, zoo names and tone (issue 39) -------------------------------------------------------------
 
 ROOT = Path(__file__).resolve().parents[1]
-ZOO = ROOT / "runtime" / "zoo_entries"
+ZOO = ROOT / "lac" / "runtime" / "zoo_entries"
 # Zoo entries being trained by the queue in docs/sweeps/queue_order.txt (docs/sweeps/harvest.sh --zoo enters the
 # spec's [zoo_seed] of each preset, default 0): the docs may name them before their folders land. Empty the set when
 # they are in the zoo.
@@ -154,7 +226,7 @@ def test_every_zoo_name_in_the_docs_is_an_entry_or_planned():
             if f"zoo:{name}" not in entries | PLANNED:
                 unknown.append(f"{_name(page)}: zoo:{name}")
     assert not unknown, (
-        "zoo names that are neither an entry in runtime/zoo_entries/ nor PLANNED:\n"
+        "zoo names that are neither an entry in lac/runtime/zoo_entries/ nor PLANNED:\n"
         + "\n".join(unknown)
         + f"\n(entries: {', '.join(sorted(entries))})"
     )
@@ -185,7 +257,7 @@ def test_the_checks_above_can_fail():
     assert "zoo:puzzle-3x3-task1/lac-l" not in PLANNED
     assert CODE_PATH.findall("`docs/experiments.md` has the runs") == ["docs/experiments.md"]
     assert not (ROOT / "docs/experiments.md").exists()
-    assert TOP_DOC.findall('(DESIGN.md, "Data") and runtime/zoo_entries/README.md') == ["DESIGN.md"]
+    assert TOP_DOC.findall('(DESIGN.md, "Data") and lac/runtime/zoo_entries/README.md') == ["DESIGN.md"]
     line = "Status, 2026-12-17, third session: the machine was not kept."
     assert {p for p in DATED if re.search(p, line, re.I)} >= {DATED[1], DATED[3], DATED[8]}
 

@@ -219,7 +219,7 @@ def family_runs(tiny_data_dir, tmp_path_factory):
 @pytest.mark.parametrize("fam", ["fql", "fawac", "idql", "cac"])
 def test_family_trains_resumes_bit_exactly_exports_and_acts_reproducibly(family_runs, fam):
     import lac
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
     from lac.run.train import restore
 
     straight, split = family_runs[fam]
@@ -284,7 +284,7 @@ def test_a_cac_run_keeps_its_noise_schedule_when_extended(tiny_data_dir, tmp_pat
 
 def _onnx(run_dir):
     """The run's ONNX artifact: the one an earlier test exported (and checked), else a new export."""
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
 
     path = run_dir / "policy.onnx"
     return path if path.exists() else export_policy(run_dir, "onnx")[0]
@@ -293,7 +293,7 @@ def _onnx(run_dir):
 @pytest.mark.parametrize("fam", ["fql", "idql", "cac"])  # one pass; time inputs and candidates
 def test_a_generative_artifact_runs_on_litert_with_the_same_noise_contract(family_runs, fam):
     import lac
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
 
     straight, _ = family_runs[fam]
     onnx_path = _onnx(straight)
@@ -313,7 +313,7 @@ def test_the_harness_times_a_ten_step_family_and_its_one_step_sibling_as_trained
     import onnx
 
     from lac.bench import run_latency
-    from runtime.latency import Protocol
+    from lac.runtime.latency import Protocol
 
     paths = [_onnx(family_runs[f][0]) for f in ("fql", "fawac")]
     doc = run_latency(paths, baselines="none", protocol=Protocol(warmup=20, iters=300), progress=False)
@@ -408,9 +408,9 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
     exported candidates and scores themselves."""
     import re
 
-    from export.artifact import ParityError, export_policy
-    from export.gate import ExportOptions
     from lac.algo.actors.idql import select_best
+    from lac.export.artifact import ParityError, export_policy
+    from lac.export.gate import ExportOptions
     from lac.run.train import restore
 
     straight, _ = family_runs[fam]
@@ -428,7 +428,7 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
     cand = float(re.search(r"candidates max ([0-9.e+-]+)", str(err.value)).group(1))
     # within the default gate's tolerance (1e-5, times the family's rounding gain: 12.2 for IDQL's 5 DDPM steps;
     # AVX-512 and AVX2 kernels round differently, 1.6e-5 against under 1e-5 for IDQL's candidates)
-    from export.parity import TOLERANCE
+    from lac.export.parity import TOLERANCE
 
     assert cand <= TOLERANCE["onnx"] * run.agent.family.rounding_gain and not (straight / "strict.onnx").exists()
 
@@ -524,9 +524,9 @@ def test_idql_ranks_32_candidates_on_every_ogbench_environment():
 
 def test_rebrac_smooths_and_penalises_its_target_and_delays_its_actor(tiny_data_dir, tmp_path):
     import lac
-    from export.artifact import export_policy
     from lac.algo.actors import rebrac
     from lac.config import make_config
+    from lac.export.artifact import export_policy
     from lac.run.train import restore, train
 
     near_edge = np.asarray(rebrac.smoothed_target_action(jnp.full((4096, 2), 0.9), jax.random.PRNGKey(0)))
@@ -579,7 +579,7 @@ def test_rebrac_smooths_and_penalises_its_target_and_delays_its_actor(tiny_data_
 
 def test_a_trained_cac_run_also_exports_and_evaluates_its_one_pass_inference(family_runs):
     import lac
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
     from lac.run.bookkeeping import RunDirError
     from lac.run.train import restore
 
@@ -603,9 +603,9 @@ def test_the_one_pass_artifact_is_plotted_with_its_own_evaluation_not_its_runs(f
     the success `lac eval --policy` measured of it; without that it has no score, and the plot says how to get one."""
     import shutil
 
-    from export.artifact import export_policy
     from lac import bench
     from lac.cli.main import main
+    from lac.export.artifact import export_policy
 
     run = tmp_path / "cac"
     shutil.copytree(family_runs["cac"][0], run)

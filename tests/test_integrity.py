@@ -16,9 +16,9 @@ from lac.data.loading import DatasetError, load_singletask, verify_digests
 from lac.data.names import dataset_files, parse
 from lac.run import checkpoint
 from lac.run.train import restore
-from runtime import LoadError
-from runtime.backends import sidecar_path
-from runtime.integrity import ONNX_DIGEST_KEY, onnx_digest_state, seal_onnx
+from lac.runtime import LoadError
+from lac.runtime.backends import sidecar_path
+from lac.runtime.integrity import ONNX_DIGEST_KEY, onnx_digest_state, seal_onnx
 
 FLIPS = 200
 

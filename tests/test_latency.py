@@ -5,9 +5,9 @@ import sys
 import numpy as np
 import pytest
 
-from export import reference_actors as ref
 from lac.bench import markdown_table, plot, run_latency
-from runtime.latency import Protocol, summarize, time_calls
+from lac.export import reference_actors as ref
+from lac.runtime.latency import Protocol, summarize, time_calls
 
 SMALL = dict(hidden=(64, 64), critic_hidden=(64, 64))
 
@@ -137,8 +137,8 @@ def test_jax_backend_runs_the_same_graphs():
 
 
 def test_int8_artifact_is_timed_next_to_float_with_its_size(exported_runs, tmp_path):
-    from export.artifact import export_policy
-    from export.gate import ExportOptions
+    from lac.export.artifact import export_policy
+    from lac.export.gate import ExportOptions
 
     run_dir = exported_runs["lac-s"]["run_dir"]
     int8, _ = export_policy(

@@ -95,7 +95,7 @@ def test_a_buffer_smaller_than_one_episode_is_refused_by_name():
 
 def test_a_zoo_entry_or_an_exported_policy_is_refused_with_what_to_fine_tune_instead(tmp_path):
     """They keep the actor alone: the zoo's error gives the card's command that trains the run again."""
-    from runtime.zoo import ZooError, resolve
+    from lac.runtime.zoo import ZooError, resolve
 
     card = json.loads(resolve("zoo:scene-task1/lac-s").with_name("card.json").read_text())
     for name in ("zoo:scene-task1/lac-s", resolve("zoo:scene-task1/lac-s")):
@@ -207,7 +207,7 @@ def test_finetuning_continues_the_run_resumes_exactly_after_a_kill_and_exports(t
     meta = json.loads((tuned / "metadata.json").read_text())
     assert meta["finetuned_from"]["run_dir"] == str(offline.resolve()) and meta["finetuned_from"]["step"] == 30
     assert not (offline / "checkpoints" / f"online_{30 + online:09d}.npz").exists()  # the offline run is untouched
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
 
     path, _ = export_policy(tuned, "onnx")
     import lac

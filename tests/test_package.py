@@ -53,7 +53,7 @@ def test_python_dash_m_lac_is_the_lac_command_and_the_version_is_written_once():
     r = subprocess.run([sys.executable, "-m", "lac", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "usage: lac" in r.stdout
     # the version appears nowhere else in the sources
-    for py in [*root.glob("lac/**/*.py"), *root.glob("runtime/**/*.py"), *root.glob("export/**/*.py")]:
+    for py in root.glob("lac/**/*.py"):
         assert f'"{declared}"' not in py.read_text(), py
 
 
@@ -70,5 +70,4 @@ def test_the_repository_ships_a_license_a_citation_a_changelog_and_type_informat
     assert "cff-version: 1.2.0" in cff and "preferred-citation:" in cff and "doi: 10.1145/3799682.3840726" in cff
     changelog = (root / "CHANGELOG.md").read_text()
     assert "## [Unreleased]" in changelog and "## [0.1.0]" in changelog and "Keep a Changelog" in changelog
-    for pkg in ("lac", "runtime", "export"):
-        assert (root / pkg / "py.typed").exists(), pkg
+    assert (root / "lac" / "py.typed").exists()  # PEP 561: it covers lac.runtime and lac.export

@@ -1,9 +1,9 @@
 """The export gate of a family that picks the best of N candidates by Q: a flip at a near-tie passes, any
-other difference fails (``export.parity.selection_parity``, numpy only)."""
+other difference fails (``lac.export.parity.selection_parity``, numpy only)."""
 
 import numpy as np
 
-from export.parity import selection_parity
+from lac.export.parity import selection_parity
 
 N, A, R = 4, 2, 200  # candidates, action size, rows (2 flipped actions of 2R comparisons: 0.5%)
 

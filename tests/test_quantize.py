@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-import export.artifact as art
-import export.gate as gate
 import lac
-from export.artifact import export_policy
-from export.gate import ExportOptions, QuantizationGateError
+import lac.export.artifact as art
+import lac.export.gate as gate
+from lac.export.artifact import export_policy
+from lac.export.gate import ExportOptions, QuantizationGateError
 from lac.run.train import restore
 
 INT8_1 = ExportOptions(quantize="int8", gate_episodes=1)

@@ -98,7 +98,7 @@ def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_
     _finished_run(sweep, "scene-task2-lac-s-s1", "lac-s", 1, online=100)  # fine-tuned: stays a run
     unfinished = _finished_run(sweep, "scene-task1-rebrac-s0", "rebrac", 0)
     (unfinished / "summary.json").write_text(json.dumps({"steps": 100}))
-    zoo = repo / "runtime" / "zoo_entries"
+    zoo = repo / "lac" / "runtime" / "zoo_entries"
     for name, step in (("scene-task1/lac-s", 40), ("scene-task1/td3bc", 200)):
         (zoo / name).mkdir(parents=True)
         (zoo / name / "card.json").write_text(json.dumps({"training_step": step}))

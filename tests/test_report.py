@@ -293,7 +293,7 @@ def test_figure1_from_runs_times_each_methods_trained_artifact_in_one_run(export
     import shutil
 
     from lac.figures import figure1_from_runs
-    from runtime.latency import Protocol
+    from lac.runtime.latency import Protocol
 
     rows = []
     for name, score in (("lac-s", 90.0), ("lac-l", 70.0)):

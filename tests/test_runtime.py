@@ -10,10 +10,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import lac
-from export.artifact import ParityError, export_policy
+from lac.export.artifact import ParityError, export_policy
 from lac.run.train import restore
-from runtime import LoadError
-from runtime.backends import sidecar_path
+from lac.runtime import LoadError
+from lac.runtime.backends import sidecar_path
 
 
 def jax_actor(run_dir):
@@ -47,7 +47,7 @@ def test_a_run_directory_loads_its_exported_policy(exported_runs):
 
 
 def test_parity_gate_refuses_a_wrong_export(exported_runs, tmp_path, monkeypatch):
-    import export.artifact as art
+    import lac.export.artifact as art
 
     original = art.to_onnx_bytes
 
@@ -130,7 +130,7 @@ def test_nonfinite_can_be_allowed(exported_runs):
 
 def _rewrite_metadata(src, dst, change):
     """A validly sealed artifact whose description was changed (as a buggy exporter might write it)."""
-    from runtime.integrity import ONNX_DIGEST_KEY, seal_onnx
+    from lac.runtime.integrity import ONNX_DIGEST_KEY, seal_onnx
 
     model = onnx.load(str(src))
     meta = json.loads(model.metadata_props[0].value)

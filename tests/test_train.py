@@ -5,6 +5,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -452,3 +453,66 @@ def test_log_to_tensorboard_writes_the_runs_metrics_and_evaluations_at_their_ste
     assert {"train/critic_loss", "eval/return_mean"} <= set(acc.Tags()["scalars"])
     train(tiny_cfg(tiny_data_dir, steps=10), run_dir=tmp_path / "plain", log=lambda *_: None)
     assert not (tmp_path / "plain" / "tensorboard").exists()
+
+
+def _wandb_history(run_file: Path) -> list[dict]:
+    """The history rows of a W&B run file (``run-<id>.wandb``): a 7-byte header, then LevelDB-style log blocks of
+    32 KiB whose records (CRC, length, kind; kind 1 whole, 2-4 first/middle/last piece) are protobuf Records."""
+    import json
+    import struct
+
+    from wandb.proto import wandb_internal_pb2 as pb
+
+    data = run_file.read_bytes()
+    assert data[:4] == b":W&B", run_file
+    pos, payloads, piece = 7, [], b""
+    while pos + 7 <= len(data):
+        left = 32768 - pos % 32768
+        _crc, length, kind = struct.unpack("<IHB", data[pos : pos + 7]) if left >= 7 else (0, 0, 0)
+        if kind == 0:  # a block's zero-filled tail
+            pos += left
+            continue
+        body, pos = data[pos + 7 : pos + 7 + length], pos + 7 + length
+        piece = body if kind in (1, 2) else piece + body
+        if kind in (1, 4):
+            payloads.append(piece)
+    rows = []
+    for raw in payloads:
+        rec = pb.Record()
+        rec.ParseFromString(raw)
+        if rec.WhichOneof("record_type") == "history":
+            rows.append({i.key or "/".join(i.nested_key): json.loads(i.value_json) for i in rec.history.item})
+    return rows
+
+
+def test_log_to_wandb_offline_writes_the_runs_metrics_and_evaluations_and_a_resume_continues_its_run(
+    tmp_path, tiny_data_dir, monkeypatch
+):
+    """``--log-to wandb`` on a machine not logged in to W&B: an offline W&B run under RUN_DIR/wandb whose history
+    holds every metrics.jsonl number under ``train/`` and each evaluation under ``eval/`` at their steps (read back
+    from W&B's own run files); the resumed process logs to the same W&B run id."""
+    from lac.run.records import read_jsonl
+
+    for var in ("WANDB_API_KEY", "WANDB_MODE", "WANDB_PROJECT"):
+        monkeypatch.delenv(var, raising=False)
+    monkeypatch.setenv("HOME", str(tmp_path))  # no ~/.netrc with W&B credentials: offline
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    run = tmp_path / "wb"
+    train(tiny_cfg(tiny_data_dir, steps=40, log_to="wandb", eval_episodes=1, eval_every=20), run_dir=run, log=print)
+    checkpoint.checkpoint_path(run / "checkpoints", 40).unlink()  # as if killed after step 20: 30 and 40 again
+    train(run_dir=run, resume=True, log=print)
+    run_id = (run / "wandb" / "run_id").read_text().strip()
+    files = sorted((run / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert [f.name for f in files] == [f"run-{run_id}.wandb"] * 2  # one W&B run, two processes
+    by_step: dict[int, dict] = {}
+    for f in files:  # in time order: the resumed process's rows replace the killed one's
+        for row in _wandb_history(f):
+            by_step.setdefault(row["_step"], {}).update(row)
+    rows = read_jsonl(run / "metrics.jsonl")
+    assert sorted(by_step) == [10, 20, 30, 40]
+    for r in rows:
+        for key in ("critic_loss", "actor_loss", "q_mean", "steps_per_sec"):
+            assert by_step[r["step"]][f"train/{key}"] == pytest.approx(r[key], rel=1e-6), (r["step"], key)
+    for e in read_jsonl(run / "eval.jsonl"):
+        assert by_step[e["step"]]["eval/success"] == e["success"]
+        assert by_step[e["step"]]["eval/return_mean"] == pytest.approx(e["return_mean"])

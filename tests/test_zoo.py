@@ -48,7 +48,7 @@ def test_a_card_shows_its_first_episode_and_its_first_success_and_says_when_it_i
 def test_a_zoo_card_is_reproduced_by_lac_eval_on_its_seeds(exported_runs, tmp_path, monkeypatch, capsys):
     import lac
     from lac.cli.main import main
-    from runtime.zoo import ZooError, entries, resolve
+    from lac.runtime.zoo import ZooError, entries, resolve
 
     monkeypatch.setenv("LAC_ZOO_DIR", str(tmp_path / "zoo"))
     run_dir = exported_runs["lac-s"]["run_dir"]
@@ -149,7 +149,7 @@ def test_every_shipped_card_is_reproduced_on_its_first_episodes():
     base install's loader on the card's seeds, give the same returns both times and the card's outcomes; on the
     platform the card was made on (its ``replay_platform``: the CPU's vector extension picks ONNX Runtime's
     kernels, and a rounding apart in one action parts a closed-loop episode), the card's returns exactly."""
-    from runtime.zoo import entries, replay_platform, zoo_dir
+    from lac.runtime.zoo import entries, replay_platform, zoo_dir
 
     shipped = entries(zoo_dir())
     assert shipped, "the package ships at least one zoo entry"
@@ -157,7 +157,7 @@ def test_every_shipped_card_is_reproduced_on_its_first_episodes():
     assert here["machine"] and here["onnxruntime"] and here["mujoco"]
     env = {k: v for k, v in __import__("os").environ.items() if k != "LAC_ZOO_DIR"}
     code = (
-        "import json, sys, lac; from lac.core.evaluate import evaluate; from runtime.zoo import entries, zoo_dir\n"
+        "import json, sys, lac; from lac.core.evaluate import evaluate; from lac.runtime.zoo import entries, zoo_dir\n"
         "for c in entries(zoo_dir()):\n"
         "    p = lac.load('zoo:' + c['name'], seed=c['eval_seed'])\n"
         "    print(json.dumps(evaluate(p.act, c['env_id'], 2, seed=c['eval_seed'], per_episode=True)))\n"
@@ -195,7 +195,7 @@ def test_the_readme_closed_loop_example_runs_as_written(tmp_path):
 def test_every_shipped_card_md_is_its_card_json_as_the_code_writes_it():
     """card.md is generated from card.json, never edited: each shipped one is what card_markdown writes today."""
     from lac.cli.zoo import card_markdown
-    from runtime.zoo import zoo_dir
+    from lac.runtime.zoo import zoo_dir
 
     cards = sorted(zoo_dir().glob("*/*/card.json"))
     assert cards
@@ -210,7 +210,7 @@ def test_a_zoo_add_killed_at_any_moment_leaves_the_old_entry_or_the_new_one_whol
     one in place whole, and nothing is left aside."""
     import lac
     from lac.cli.main import main
-    from runtime.zoo import entries
+    from lac.runtime.zoo import entries
 
     zoo = tmp_path / "zoo"
     add = ["zoo", "add", "--name", "puzzle-3x3-task1/mine", "--episodes", "1", "--no-video", "--iters", "20"]
@@ -256,7 +256,7 @@ def test_a_card_carries_three_figures_and_annotate_adds_them_to_an_older_card(ex
 
     from lac.cli.main import main
     from lac.cli.zoo import FRESH_SEED
-    from runtime.zoo import entries
+    from lac.runtime.zoo import entries
 
     zoo = tmp_path / "zoo"
     run = tmp_path / "run"

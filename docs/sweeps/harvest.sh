@@ -12,7 +12,7 @@ set -uo pipefail
 DIR=$(realpath "$1"); PREFIX=$2; ZOO=${3:-}
 STATUS=$(cd "$(dirname "$0")" && pwd)/queue_status.py  # what "finished" means, and which run the zoo takes
 cd "${LAC_RESULTS_REPO:-$(dirname "$0")/../..}"  # docs/results/runs and the zoo are the repository's
-export LAC_ZOO_DIR=${LAC_ZOO_DIR:-$PWD/runtime/zoo_entries}
+export LAC_ZOO_DIR=${LAC_ZOO_DIR:-$PWD/lac/runtime/zoo_entries}
 exec 9>"$DIR/.harvest.lock" && flock 9  # two lanes never harvest one sweep at once
 for run in "$DIR"/runs/*/; do
   run=${run%/}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from lac.core.errors import UserError
 
-TARGETS = ("aarch64", "cortex-m", "host")  # lac export --target (export.c_actor.TARGET_BLOCK's keys)
+TARGETS = ("aarch64", "cortex-m", "host")  # lac export --target (lac.export.c_actor.TARGET_BLOCK's keys)
 
 
 def add_eval(sub) -> None:
@@ -198,7 +198,7 @@ def add_export(sub) -> None:
 
 
 def _export_options(args):
-    from export.gate import ExportOptions
+    from lac.export.gate import ExportOptions
 
     return ExportOptions(
         quantize=args.quantize,
@@ -210,7 +210,7 @@ def _export_options(args):
 
 
 def run_export(args) -> int:
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
 
     if args.format == "c":
         return run_export_c(args)
@@ -253,14 +253,14 @@ def run_export(args) -> int:
 
 
 def c_block(args) -> int:
-    """The float32 C actor's block: ``--c-block`` where given, else ``--target``'s (export.c_actor.TARGET_BLOCK)."""
-    from export.c_actor import TARGET_BLOCK
+    """The float32 C actor's block: ``--c-block`` where given, else ``--target``'s (lac.export.c_actor.TARGET_BLOCK)."""
+    from lac.export.c_actor import TARGET_BLOCK
 
     return args.c_block if args.c_block is not None else TARGET_BLOCK[args.target]
 
 
 def run_export_c(args) -> int:
-    from export.c_export import export_c
+    from lac.export.c_export import export_c
 
     path, meta = export_c(
         args.run_dir, args.out, _export_options(args), checkpoint_file=args.checkpoint, opset=args.opset,

@@ -67,7 +67,7 @@ def run(args) -> int:
         if len(args.results) == 1 and args.results[0].endswith(".json"):
             doc = json.loads(Path(args.results[0]).read_text())
         else:
-            from runtime.latency import Protocol
+            from lac.runtime.latency import Protocol
 
             doc = bench.run_latency(
                 bench.plot_inputs(args.results), "none", ("onnxruntime",), Protocol(args.warmup, args.iters)
@@ -79,7 +79,7 @@ def run(args) -> int:
         scores = json.loads(Path(args.scores).read_text()) if args.scores else None
         print(f"wrote {bench.plot(doc, args.out, scores)}")
         return 0
-    from runtime.latency import Protocol
+    from lac.runtime.latency import Protocol
 
     backends = bench.BACKENDS if args.backend == "all" else tuple(b.strip() for b in args.backend.split(","))
     doc = bench.run_latency(

@@ -26,7 +26,7 @@ def run_demo(
     zoo_episodes: int = 10,
 ) -> dict:
     """The demo's seven steps: data, training, export, acting, latency, the zoo's policies, where things went."""
-    from runtime.zoo import entries  # (the base install's loader: no MuJoCo)
+    from lac.runtime.zoo import entries  # (the base install's loader: no MuJoCo)
 
     if any(c.get("env_id") for c in entries()):  # a video will be rendered: MuJoCo's GL backend before MuJoCo
         from lac.core.video import prepare_headless
@@ -103,7 +103,7 @@ def _train(data_dir: Path, run_dir: Path, steps: int, eval_episodes: int, seed: 
 
 def _export(run_dir: Path) -> Path:
     """Step 3: the ONNX artifact, behind its parity gate."""
-    from export.artifact import export_policy
+    from lac.export.artifact import export_policy
 
     onnx_path, meta = export_policy(run_dir, "onnx")
     par = meta["parity"]
@@ -132,7 +132,7 @@ def _latency(onnx_path: Path, out: Path, iters: int) -> tuple[dict, list[str]]:
     """Step 5: the artifact against a 10-step flow and a 10-step diffusion actor at batch 1; the files written."""
     from lac.bench import markdown_table, run_latency
     from lac.core.atomic import atomic_write_text
-    from runtime.latency import Protocol
+    from lac.runtime.latency import Protocol
 
     doc = run_latency(
         [onnx_path],
@@ -208,7 +208,7 @@ def zoo_showcase(out: Path, episodes: int, seed: int, iters: int, workers: int =
     The episodes run in ``workers`` processes (an entry's outcome does not depend on which); the timing runs
     afterwards, one entry at a time in this process, with nothing else of the demo running beside it."""
     from lac.core.atomic import atomic_write_text
-    from runtime.zoo import entries, zoo_dir
+    from lac.runtime.zoo import entries, zoo_dir
 
     cards = [c for c in entries() if c.get("env_id")]
     if not cards:
@@ -282,7 +282,7 @@ def _zoo_rows(cards: list[dict], results: list[dict], seed: int, iters: int) -> 
     import numpy as np
 
     import lac
-    from runtime.latency import Protocol, summarize, time_calls
+    from lac.runtime.latency import Protocol, summarize, time_calls
 
     rows, files = [], []
     for c, res in zip(cards, results):

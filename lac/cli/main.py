@@ -386,7 +386,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     _, run = COMMANDS[args.command]
     from lac.core.errors import UserError
-    from runtime.policy import LoadError
+    from lac.runtime.policy import LoadError
 
     try:
         return int(run(args) or 0)

@@ -1,4 +1,4 @@
-"""``lac zoo``: trained artifacts with cards (runtime.zoo is the loader; this writes and lists entries)."""
+"""``lac zoo``: trained artifacts with cards (lac.runtime.zoo is the loader; this writes and lists entries)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import numpy as np
 from lac.core.atomic import fsync_dir
 from lac.core.errors import UserError
 
-ZOO_HELP = "the zoo folder (default $LAC_ZOO_DIR or the package's runtime/zoo_entries)"
+ZOO_HELP = "the zoo folder (default $LAC_ZOO_DIR or the package's lac/runtime/zoo_entries)"
 
 
 def add(sub) -> None:
@@ -60,7 +60,7 @@ def run(args) -> int:
         from lac.core.video import prepare_headless
 
         prepare_headless()
-    from runtime.zoo import entries, zoo_dir
+    from lac.runtime.zoo import entries, zoo_dir
 
     root = Path(args.zoo) if args.zoo else zoo_dir()
     if args.zoo_command == "list":
@@ -127,13 +127,13 @@ def add_entry(
     ``video``, ``episode.gif``: the card's first episode and, if it fails, its first success, replayed).
     A policy's ONNX artifact in the run is exported again when it is older than the run's last checkpoint."""
     import lac
-    from export.artifact import export_policy
     from lac.core.atomic import atomic_write_text
     from lac.core.evaluate import evaluate
     from lac.core.procs import source_commit
+    from lac.export.artifact import export_policy
     from lac.run.train import load_config
-    from runtime.latency import Protocol, summarize, time_calls
-    from runtime.zoo import replay_platform
+    from lac.runtime.latency import Protocol, summarize, time_calls
+    from lac.runtime.zoo import replay_platform
 
     if episodes < 1:
         raise UserError("a card needs at least one evaluation episode (--episodes)")

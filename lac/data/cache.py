@@ -188,7 +188,7 @@ def _build_locked(cdir: Path, sources: list[Path], load, shape, extra: dict, pro
         at += len(rows)
     vi.flush()
     del out, vi
-    from runtime.integrity import sha256_file
+    from lac.runtime.integrity import sha256_file
 
     records = {}
     for k in ARRAYS:
@@ -209,7 +209,7 @@ def _build_locked(cdir: Path, sources: list[Path], load, shape, extra: dict, pro
 
 def verify(cdir: Path) -> list[str]:
     """The arrays whose sha256 no longer matches the manifest (empty: the cache is intact)."""
-    from runtime.integrity import sha256_file
+    from lac.runtime.integrity import sha256_file
 
     manifest = json.loads((Path(cdir) / "manifest.json").read_text())
     return [n for n, rec in manifest["arrays"].items() if sha256_file(Path(cdir) / f"{n}.npy") != rec["sha256"]]

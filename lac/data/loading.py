@@ -94,7 +94,7 @@ def verify_digests(train_path: Path, val_path: Path) -> str:
     Returns ``"verified"``, or ``"no provenance"`` for files without one (official OGBench files;
     their zip CRCs are still checked by `check_file`). A mismatch is a DatasetError.
     """
-    from runtime.integrity import sha256_file
+    from lac.runtime.integrity import sha256_file
 
     prov_path = provenance_path(train_path)
     if not prov_path.exists():

@@ -3,6 +3,7 @@ training segment, logs, evaluations, summary), checkpoints and the divergence gu
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import socket
@@ -127,7 +128,7 @@ class Bookkeeping:
         run.metadata["history"] = [*before.get("history", []), segment]
         if "finetuned_from" in before:  # (lac finetune): the offline run it continues
             run.metadata["finetuned_from"] = before["finetuned_from"]
-        self.trackers = Trackers(cfg.log_to, self.run_dir, start)
+        self.trackers = Trackers(cfg.log_to, self.run_dir, start, dataclasses.asdict(cfg), self.log)
         atomic_write_text(self.run_dir / "config.json", cfg.to_json() + "\n")
         atomic_write_text(self.run_dir / "metadata.json", json.dumps(run.metadata, indent=2) + "\n")
         counts = run.metadata["param_counts"]

@@ -373,7 +373,7 @@ def _finetunable(run_dir: str | Path) -> Path:
     keep the actor alone; fine-tuning continues the critic too) and how to get a run that can."""
     text, path = str(run_dir), Path(run_dir)
     if text.startswith("zoo:"):
-        from runtime.zoo import resolve
+        from lac.runtime.zoo import resolve
 
         card = resolve(text).with_name("card.json")  # (an unknown name: the zoo's error, naming its entries)
     elif path.is_file():

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 
@@ -106,18 +108,30 @@ def train(
     resume: bool = False,
     steps: int | None = None,
     progress: bool | None = None,
-    log=print,
+    log: Callable[[str], None] = print,
     checkpoint_file: str | Path | None = None,
     settings: dict | None = None,
 ) -> dict:
-    """Train a new run from ``cfg``, or resume ``run_dir`` (its saved config; ``steps`` may extend it).
+    """Train a new run from ``cfg``, or resume ``run_dir`` from its saved config and latest checkpoint.
 
-    ``settings``: other fields of ``RESUME_SETTINGS`` to change on resume (evaluation, logging, checkpoints).
+    Args:
+        cfg: The configuration of a new run ([`make_config`][lac.config.make_config]); ``None`` on resume.
+        run_dir: The run's directory (default: one under ``runs/`` named from the config).
+        resume: Continue ``run_dir`` instead of starting it.
+        steps: On resume, a new total of offline steps (it may extend the run).
+        progress: Show a progress bar (default: the config's ``progress``).
+        log: Where progress lines go.
+        checkpoint_file: Resume from this checkpoint instead of the latest; the run's later checkpoints are set
+            aside (renamed ``.ckpt_*.superseded``), as the run continues from there.
+        settings: Other fields of ``RESUME_SETTINGS`` to change on resume (evaluation, logging, checkpoints).
 
-    ``checkpoint_file``: resume from this checkpoint of the run instead of the latest; the run's
-    later checkpoints are set aside (renamed ``.ckpt_*.superseded``), as the run continues from there.
+    Returns:
+        The final summary (success rates by step, the score, timings), also written to ``summary.json``.
 
-    Returns the final summary, also written to ``summary.json``.
+    Raises:
+        RunDirError: A new run into a directory that holds one, or a resume of a directory that holds none.
+        ConfigError: A configuration, or a change on resume, that is refused.
+        DivergenceError: The losses became non-finite (the last good checkpoint is kept).
     """
     cfg, run_dir = open_run(cfg, run_dir, resume, steps, progress, settings)
     run = Run.build(cfg)
@@ -278,9 +292,22 @@ def restore(
     checkpoint_file: str | Path | None = None,
     make_env: bool = True,
     inference: dict | None = None,
-):
-    """Load a run's config, agent and train state: ``(run, state, step, checkpoint_path)``. ``inference``:
-    INFERENCE_SETTINGS to act with instead of the trained ones (the state is the same)."""
+) -> tuple[Run, Any, int, Path]:
+    """Load a run's config, agent and train state.
+
+    Args:
+        run_dir: The run's directory.
+        checkpoint_file: A checkpoint other than the latest.
+        make_env: Build the run's environment too (to evaluate or act); ``False`` for export alone.
+        inference: ``INFERENCE_SETTINGS`` to act with instead of the trained ones (the state is the same).
+
+    Returns:
+        ``(run, state, step, checkpoint_path)``: the built run (config, agent, environment), its train state,
+        the step it was saved at and the file.
+
+    Raises:
+        RunDirError: No run or no checkpoint there, or an inference setting that may not change.
+    """
     from lac.config import INFERENCE_SETTINGS
 
     run_dir = Path(run_dir)

@@ -183,9 +183,29 @@ def run_sweep(
     only: list[str] | None = None,
     seeds_together: bool = False,
 ) -> dict:
-    """Run every unfinished cell (or the cells named in ``only``, in the spec's order); return
-    ``{"done": [...], "failed": {name: error}, "skipped": [...]}``. ``seeds_together`` (local engine): the seeds of
-    one configuration train as one vmapped state in one process (``lac train --seeds``)."""
+    """Run every unfinished cell of a sweep spec (or the cells named in ``only``, in the spec's order).
+
+    Args:
+        spec_path: The sweep's TOML spec (environments x presets x seeds, a grid, settings).
+        sweep_dir: Its directory: the spec's copy, one run directory per cell, logs and status.
+        engine: ``local`` (child processes on this machine) or ``ray`` (one Ray task per run).
+        jobs: Runs at once (local engine; default: the cores over ``cpus_per_run``).
+        cpus_per_run: Cores each run is pinned to (local) or asks Ray for.
+        gpus_per_run: GPUs each run asks Ray for.
+        address: The Ray cluster to join (default: start one here).
+        progress: Show a progress bar.
+        poll: Seconds between status checks.
+        log: Where progress lines go.
+        only: Cell names to run, of those the spec makes.
+        seeds_together: The seeds of one configuration train as one vmapped state in one process (local engine,
+            ``lac train --seeds``).
+
+    Returns:
+        ``{"done": [...], "failed": {name: error}, "skipped": [...]}``.
+
+    Raises:
+        UserError: An unknown engine or cell name, or a spec that does not parse.
+    """
     if engine not in ("local", "ray"):
         raise UserError(f"unknown engine {engine!r}; choose local or ray")
     if seeds_together and engine != "local":

@@ -3,7 +3,7 @@
 Imports the training side's networks and the converters; nothing on the training path imports it.
 """
 
-from export.artifact import export_policy
-from export.gate import ExportError, ExportOptions, ParityError, QuantizationGateError
+from lac.export.artifact import export_policy
+from lac.export.gate import ExportError, ExportOptions, ParityError, QuantizationGateError
 
 __all__ = ["ExportError", "ExportOptions", "ParityError", "QuantizationGateError", "export_policy"]

@@ -1,5 +1,5 @@
 """ONNX actor graph -> a dependency-free C99 source and header (``lac export --format c``); the graph is read
-by `export.onnx_graph`.
+by `lac.export.onnx_graph`.
 
 The generator reads the ONNX artifact's graph, not the JAX parameters, so every deterministic artifact
 converts (own-data ones, with their action-space affine map, included) and the ONNX file stays the one
@@ -22,7 +22,7 @@ The emitted C:
 - a dense layer with a single block of outputs (the action layer) runs four accumulator chains over
   interleaved inputs, so it is not bound by one multiply-add chain's latency.
 - int8 (``precision="int8"``, with ``calibration`` observations): the full integer actor of
-  `export.c_int8` (int8 weights and activation codes, int32 dot products, requantisation between layers).
+  `lac.export.c_int8` (int8 weights and activation codes, int32 dot products, requantisation between layers).
 
 The source ends with a ``lac_sha256`` comment over every byte before it; the description records the
 header's digest, so a loader verifies both files.
@@ -35,9 +35,9 @@ import json
 
 import numpy as np
 
-from export.c_float import TANH_CLAMP, TANH_MAX_ABS_ERROR, float_program, prelude_c
-from export.onnx_graph import SUPPORTED_OPS, CExportError, read_graph
-from runtime.integrity import seal_c
+from lac.export.c_float import TANH_CLAMP, TANH_MAX_ABS_ERROR, float_program, prelude_c
+from lac.export.onnx_graph import SUPPORTED_OPS, CExportError, read_graph
+from lac.runtime.integrity import seal_c
 
 GENERATOR_VERSION = "3"  # 2: GELU and Tanh as vectorisable passes; 3: the full int8 actor, split action layer
 DEFAULT_BLOCK = 64  # output channels per packed block: SIMD hosts (16 suits a Cortex-M; docs/edge.md)
@@ -59,7 +59,7 @@ def generate(
 
     ``description`` (the artifact's metadata, JSON-able) is embedded as ``lac_description()``; the
     header's digest and the generator's settings are added to it. ``precision="int8"`` builds the integer actor
-    of `export.c_int8`, whose ranges come from ``calibration`` (observations, rows of the graph's input).
+    of `lac.export.c_int8`, whose ranges come from ``calibration`` (observations, rows of the graph's input).
     """
     if precision not in ("float32", "int8"):
         raise CExportError(f"unknown precision {precision!r}; choose float32 or int8")
@@ -67,7 +67,7 @@ def generate(
         raise CExportError(f"block must be a positive multiple of 4, got {block}")
     graph = read_graph(model)
     if precision == "int8":
-        from export.c_int8 import program  # the full int8 path
+        from lac.export.c_int8 import program  # the full int8 path
 
         prog = program(graph, calibration)
     else:

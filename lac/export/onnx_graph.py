@@ -1,4 +1,4 @@
-"""An ONNX actor graph read as a list of row operations, for the C generator (`export.c_actor`).
+"""An ONNX actor graph read as a list of row operations, for the C generator (`lac.export.c_actor`).
 
 Every tensor is a row of a batch (``(B, n)``): the graph's inputs, and the outputs of the operators the
 deterministic family's export emits (Gemm, MatMul, Gelu with the tanh approximation, Tanh, Relu, Clip,

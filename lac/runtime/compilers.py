@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from runtime.backends import BackendError
+from lac.runtime.backends import BackendError
 
 # -ffp-contract=fast: fused multiply-adds (ISO C modes turn contraction off); no -ffast-math, so NaN tests
 # and the order of operations stay IEEE.

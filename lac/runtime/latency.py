@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from runtime.backends import keep_alive
+from lac.runtime.backends import keep_alive
 
 
 @dataclass(frozen=True)
@@ -108,7 +108,7 @@ def native_runner(path: str | os.PathLike[str], inputs: Sequence[np.ndarray]) ->
 
     ``path``: a ``.c`` actor (compiled into the native cache on first use) or a built library with its record.
     """
-    from runtime.native import NativeBackend
+    from lac.runtime.native import NativeBackend
 
     backend = NativeBackend.from_path(path)
     x = np.ascontiguousarray(inputs[0], np.float32)

@@ -4,7 +4,7 @@
 or the ONNX artifact on ONNX Runtime for a C export from a ``.onnx``) within a tolerance on a parity set; an int8
 one, whose actions differ from the float ones by design, must keep its success within ``max_success_drop`` of the
 float artifact's over the same seeded episodes. `ExportOptions` holds those settings for the ONNX/TFLite
-exporter (``export.artifact.export_policy``) and the C exporter (``export.c_export.export_c``) alike.
+exporter (``lac.export.artifact.export_policy``) and the C exporter (``lac.export.c_export.export_c``) alike.
 """
 
 from __future__ import annotations

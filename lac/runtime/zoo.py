@@ -4,7 +4,7 @@ A zoo entry is a folder ``<zoo>/<env-task>/<preset>/`` holding ``policy.onnx`` a
 trained it, how to reproduce it, its success over seeded episodes, its latency, size and parity) with the
 same card as ``card.md``. ``lac zoo add RUN_DIR`` writes one from a run directory; ``lac zoo list`` prints
 them; ``lac.load("zoo:puzzle-3x3-task1/lac-s")`` loads one with the base install. The zoo's folder is
-``runtime/zoo_entries/`` in the package, or ``$LAC_ZOO_DIR``.
+``lac/runtime/zoo_entries/`` in the package, or ``$LAC_ZOO_DIR``.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import platform
 from pathlib import Path
 from typing import Any
 
-from runtime.errors import LoadError
+from lac.runtime.errors import LoadError
 
 PREFIX = "zoo:"
 
@@ -25,7 +25,7 @@ class ZooError(LoadError):
 
 
 def zoo_dir() -> Path:
-    """Where the zoo lives: ``$LAC_ZOO_DIR``, else the package's own ``runtime/zoo_entries``."""
+    """Where the zoo lives: ``$LAC_ZOO_DIR``, else the package's own ``lac/runtime/zoo_entries``."""
     return Path(os.environ.get("LAC_ZOO_DIR") or Path(__file__).with_name("zoo_entries"))
 
 
@@ -45,7 +45,7 @@ def replay_platform() -> dict[str, str | None]:
     differ by a rounding (1e-7), and a closed-loop episode can part from the card's from there on."""
     from importlib.metadata import PackageNotFoundError, version
 
-    from runtime.compilers import cpu_model_and_flags
+    from lac.runtime.compilers import cpu_model_and_flags
 
     flags = set(cpu_model_and_flags()[1].split())
     simd = next((v for v in ("avx512f", "avx2", "avx", "asimd", "neon") if v in flags), None)

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 
-from runtime.integrity import IntegrityError, json_digest_ok, onnx_digest_state, sha256_bytes
+from lac.runtime.integrity import IntegrityError, json_digest_ok, onnx_digest_state, sha256_bytes
 
 if TYPE_CHECKING:
     from ai_edge_litert.interpreter import Interpreter

@@ -12,19 +12,19 @@ from typing import Any
 import jax
 import numpy as np
 
-from export.converters import onnx_from_jax, onnx_int8, tflite_from_jax
-from export.gate import (
+from lac import __version__
+from lac.core.atomic import atomic_write_bytes, atomic_write_text
+from lac.export.converters import onnx_from_jax, onnx_int8, tflite_from_jax
+from lac.export.gate import (
     ExportError,
     ExportOptions,
     ParityError,
     refuse_a_failed_gate,
     success_gate,
 )
-from export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
-from lac import __version__
-from lac.core.atomic import atomic_write_bytes, atomic_write_text
-from runtime.backends import CHECK_NAME, NOISE_NAME, sidecar_path
-from runtime.integrity import seal_json, seal_onnx, sha256_bytes
+from lac.export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
+from lac.runtime.backends import CHECK_NAME, NOISE_NAME, sidecar_path
+from lac.runtime.integrity import seal_json, seal_onnx, sha256_bytes
 
 FORMAT = "lac-policy"
 # 2: the ONNX file ends with a lac_sha256 digest entry; the TFLite description carries its own digest.
@@ -156,7 +156,7 @@ def to_tflite_bytes(
 
 
 def _tflite_runner(model: bytes) -> Callable:
-    from runtime.backends import LiteRTBackend
+    from lac.runtime.backends import LiteRTBackend
 
     backend = LiteRTBackend(model, threads=1)
     return backend.run
@@ -337,14 +337,32 @@ def export_policy(
     checkpoint_file: str | Path | None = None,
     inference: dict | None = None,
 ) -> tuple[Path, dict]:
-    """Export the actor of ``run_dir``'s latest (or given) checkpoint; return ``(path, metadata)``.
+    """Export the actor of a run's latest (or given) checkpoint to a self-describing ONNX or TFLite artifact.
 
     Float artifacts must match the JAX actor within ``options.tolerance`` (the parity gate). With
     ``options.quantize="int8"`` the float graph is built and parity-checked first, then quantized with
     observations from the run's own data; the int8 artifact's action error against JAX is recorded, and it
     is written only if its success over ``options.gate_episodes`` seeded episodes is at most
-    ``options.max_success_drop`` below the float artifact's on the same episodes. ``inference``: the
-    family's inference settings other than the trained ones (``lac export --num-samples``).
+    ``options.max_success_drop`` below the float artifact's on the same episodes.
+
+    Args:
+        run_dir: A training run's directory.
+        fmt: ``onnx`` or ``tflite``.
+        out: Where to write it (default: ``policy.onnx``, ``policy.tflite``, ``policy.int8.onnx`` ... in the run).
+        options: The gates and the quantization ([`ExportOptions`][lac.export.gate.ExportOptions]).
+        opset: The ONNX opset.
+        checkpoint_file: A checkpoint of the run other than its latest.
+        inference: The family's inference settings other than the trained ones (``num_samples``,
+            ``consistency_sample_steps``; ``lac export --num-samples``).
+
+    Returns:
+        ``(path, metadata)``: the written artifact and its description (the metadata ``lac.load`` reads).
+
+    Raises:
+        ExportError: An unknown format, a run that cannot be exported, or options that do not apply.
+        ParityError: The converted graph's actions differ from the JAX actor's past the tolerance (nothing
+            written).
+        QuantizationGateError: The int8 artifact loses more success than allowed (nothing written).
     """
     opts = options or ExportOptions()
     if fmt not in TOLERANCE:

@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from runtime.backends import BACKENDS, BackendError, Engine, LiteRTBackend, OnnxBackend
-from runtime.errors import LoadError
-from runtime.native import NativeBackend
+from lac.runtime.backends import BACKENDS, BackendError, Engine, LiteRTBackend, OnnxBackend
+from lac.runtime.errors import LoadError
+from lac.runtime.native import NativeBackend
 
 if TYPE_CHECKING:
     from gymnasium.spaces import Box
@@ -41,12 +41,13 @@ def _box(space: dict) -> Box:
 
 
 class Policy:
-    """A policy: one observation -> one action, a batch -> a batch.
+    """A policy: one observation -> one action, a batch -> a batch. Made by [`lac.load`][lac.load].
 
     A generative family's artifact (flow, diffusion, consistency) takes standard-normal noise as a
     second graph input; the Policy draws it from its own ``numpy.random.default_rng(seed)`` (``seed``
-    of `load`, or `reseed`), so ``act(obs)`` is the same call for every family and the
-    same seed gives the same actions. A deterministic artifact ignores the seed.
+    of [`load`][lac.runtime.policy.load], or [`reseed`][lac.runtime.policy.Policy.reseed]), so ``act(obs)`` is
+    the same call for every family and the same seed gives the same actions. A deterministic artifact ignores
+    the seed.
 
     ``act(obs)`` accepts an array (or list) of the observation space's shape, or a batch
     ``(B, *shape)``; any real dtype is converted to float32. Bad input raises ``ValueError`` or
@@ -56,6 +57,16 @@ class Policy:
     Threads: a Policy may be shared by any number of threads; each call gets its own correct action
     on every backend (each thread runs on its own engine binding or interpreter, made on its first
     call). Every call returns a new array.
+
+    Attributes:
+        observation_space: The observations it takes (a ``gymnasium.spaces.Box``, from the artifact's metadata).
+        action_space: The actions it gives (a ``gymnasium.spaces.Box``).
+        metadata: The artifact's description: environment, preset, family, training step, spaces, digests.
+        source: Where it was loaded from (the resolved file).
+        integrity: ``"verified"`` when the artifact's sha256 digest was checked before serving, ``"unverified"``
+            when ``verify=False`` skipped the check, ``"legacy (no digest)"`` for an artifact written before
+            artifacts carried one.
+        allow_nonfinite: Whether NaN or inf observations are served rather than refused.
     """
 
     def __init__(
@@ -86,16 +97,21 @@ class Policy:
         self.reseed(seed)
 
     def reseed(self, seed: int | None) -> None:
-        """Restart the noise generator (a stochastic family's actions then repeat those of the same seed)."""
+        """Restart the noise generator, so a stochastic family's actions repeat those of the same seed.
+
+        Args:
+            seed: The seed of ``numpy.random.default_rng``; ``None`` draws fresh entropy.
+        """
         self._rng = np.random.default_rng(seed)
 
     @property
     def stochastic(self) -> bool:
-        """True when the graph takes noise (the action depends on the seed as well as the observation)."""
+        """Whether the graph takes noise (the action then depends on the seed as well as the observation)."""
         return bool(self._noise_shape)
 
     @property
     def backend(self) -> str:
+        """The engine serving the artifact: ``onnxruntime``, ``litert`` or ``native``."""
         return self._backend.name
 
     def _convert(self, obs: npt.ArrayLike) -> np.ndarray:
@@ -149,7 +165,20 @@ class Policy:
         return (x[None] if single else x), single
 
     def act(self, obs: npt.ArrayLike) -> np.ndarray:
-        """Action(s) for one observation ``(obs_dim,)`` -> ``(act_dim,)``, or a batch -> ``(B, act_dim)``."""
+        """The action for one observation, or the actions for a batch.
+
+        Args:
+            obs: One observation of the observation space's shape ``(obs_dim,)``, or a batch ``(B, obs_dim)``;
+                an array or a nested list of any real dtype (converted to float32).
+
+        Returns:
+            A new float32 array: ``(act_dim,)`` for one observation, ``(B, act_dim)`` for a batch.
+
+        Raises:
+            ValueError: The shape is neither, the batch is empty, a value is NaN or inf (unless the policy was
+                loaded with ``allow_nonfinite=True``) or outside float32's range.
+            TypeError: The observation is not numeric (strings, objects, ragged lists, masked arrays).
+        """
         # Fast path: one float32 (or float64, MuJoCo's, converted on the way in) observation of the right shape,
         # on the batch-1 path of the first thread that acted; the finiteness check is the graph's own (or the
         # backend's), and None sends a bad observation below, to the checks that name what is wrong.
@@ -197,7 +226,17 @@ class Policy:
     def predict(
         self, observation: npt.ArrayLike, state: object = None, episode_start: object = None, deterministic: bool = True
     ) -> tuple[np.ndarray, None]:
-        """The ``(action, state)`` convention of tools such as Stable-Baselines3; state is always None."""
+        """The ``(action, state)`` convention of tools such as Stable-Baselines3.
+
+        Args:
+            observation: As for [`act`][lac.runtime.policy.Policy.act].
+            state: Ignored (the policy has no recurrent state).
+            episode_start: Ignored.
+            deterministic: Ignored: a deterministic artifact is deterministic, a generative one draws its noise.
+
+        Returns:
+            ``(act(observation), None)``.
+        """
         return self.act(observation), None
 
     def __repr__(self) -> str:
@@ -277,21 +316,35 @@ def load(
     seed: int | None = None,
     providers: Sequence[str] | None = None,
 ) -> Policy:
-    """Load an exported LAC policy.
+    """Load an exported LAC policy (what [`lac.load`][lac.load] calls).
 
-    ``path``: ``zoo:<env-task>/<preset>`` (a trained artifact shipped in the zoo, `runtime.zoo`), a
-    ``.onnx`` file, a ``.tflite`` file (with its ``.json`` description beside it), a C actor
-    ``.c`` (with its ``.h``; compiled into a cache on first load, see `runtime.native`) or a library built
-    from one (``.so`` with its ``.json``), or a run directory holding ``policy.onnx`` / ``policy.tflite`` /
-    ``policy.c``. ``backend``: ``auto`` (by file type), ``onnxruntime``, ``litert`` or ``native``. ``threads``:
-    intra-op threads of the engine. ``verify``: check the
-    artifact's sha256 digest before serving it (a mismatch raises LoadError); ``False`` skips the
-    check with a warning. ``seed``: the noise generator of a generative family's artifact. ``providers``: ONNX
-    Runtime execution providers to run an ``.onnx`` artifact on, in order of preference (default
-    ``["CPUExecutionProvider"]``; one this onnxruntime install lacks is an error naming those it has).
+    Args:
+        path: ``zoo:<env-task>/<preset>`` (a trained artifact shipped in the zoo, ``lac.runtime.zoo``), a
+            ``.onnx`` file, a ``.tflite`` file (with its ``.json`` description beside it), a C actor ``.c`` (with
+            its ``.h``; compiled into a cache on first load, ``lac.runtime.native``) or a library built from one
+            (``.so`` with its ``.json``), or a run directory holding ``policy.onnx``, ``policy.tflite`` or
+            ``policy.c``.
+        backend: ``auto`` (by file type), ``onnxruntime``, ``litert`` or ``native``.
+        threads: Intra-op threads of the engine.
+        allow_nonfinite: Serve NaN or inf observations instead of refusing them.
+        verify: Check the artifact's sha256 digest before serving it; ``False`` skips the check with a warning.
+        seed: The noise generator's seed, for a generative family's artifact.
+        providers: ONNX Runtime execution providers to run an ``.onnx`` artifact on, in order of preference
+            (default ``["CPUExecutionProvider"]``), e.g. ``["CUDAExecutionProvider", "CPUExecutionProvider"]``
+            with onnxruntime-gpu installed.
+
+    Returns:
+        The [`Policy`][lac.runtime.policy.Policy], checked: its graph takes the described observations and
+        gives the described actions.
+
+    Raises:
+        LoadError: The file is missing, of an unknown kind, damaged (its digest does not match), its graph
+            disagrees with its description, the backend cannot serve it, or a provider is not in this
+            onnxruntime install (the error names those it has).
+        ValueError: An unknown backend name.
     """
-    if str(path).startswith("zoo:"):  # a zoo entry shipped with the package (runtime.zoo)
-        from runtime.zoo import resolve as zoo_resolve
+    if str(path).startswith("zoo:"):  # a zoo entry shipped with the package (lac.runtime.zoo)
+        from lac.runtime.zoo import resolve as zoo_resolve
 
         path = zoo_resolve(str(path))
     path = _resolve(Path(path))

@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax.core.scope import VariableDict
 
-from export.converters import onnx_from_jax, tflite_from_jax
 from lac.algo.networks import MLP
+from lac.export.converters import onnx_from_jax, tflite_from_jax
 
 
 @dataclass(frozen=True)

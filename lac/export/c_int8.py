@@ -4,7 +4,7 @@ and where the action leaves.
 
 It takes a chain ``[elementwise ops] dense [elementwise ops] dense ... dense [elementwise ops]`` (the
 deterministic family's actor is dense, GELU, dense, GELU, dense, tanh, clip) and quantises it with
-observations from the run's data (the parity set, `export.parity.parity_observations`):
+observations from the run's data (the parity set, `lac.export.parity.parity_observations`):
 
 - **input**: feature ``i`` of the observation (after any leading elementwise ops, which stay float) is mapped
   to a code ``a = round(127 (x - lo_i) / (hi_i - lo_i))`` in ``[0, 127]``, saturating, with ``lo_i``/``hi_i``
@@ -34,8 +34,8 @@ import dataclasses
 
 import numpy as np
 
-from export.c_float import ELEMENTWISE, array_c, elementwise_c
-from export.onnx_graph import CExportError, _Op
+from lac.export.c_float import ELEMENTWISE, array_c, elementwise_c
+from lac.export.onnx_graph import CExportError, _Op
 
 CODE_MAX = 127  # activation codes are 0..127: a pair of code x weight products fits an int16
 PAD = 32  # each layer's input width is padded to a multiple of 32 (one AVX2 register of codes)
@@ -328,7 +328,7 @@ def _ops_text(ops) -> str:
 
 
 def program(graph: dict, calibration: np.ndarray | None) -> dict:
-    """The int8 actor's C body, arrays and buffers (the interface of `export.c_actor.generate`)."""
+    """The int8 actor's C body, arrays and buffers (the interface of `lac.export.c_actor.generate`)."""
     if calibration is None:
         raise CExportError("the int8 C actor is calibrated on observations: pass calibration (the parity set)")
     p = plan(graph, calibration)

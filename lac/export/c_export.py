@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from export.c_actor import DEFAULT_BLOCK, CExportError, generate
-from export.gate import ExportError, ExportOptions, ParityError, refuse_a_failed_gate, success_gate
-from export.parity import TOLERANCE, measure
 from lac.core.atomic import atomic_write_text
-from runtime.integrity import sha256_bytes
+from lac.export.c_actor import DEFAULT_BLOCK, CExportError, generate
+from lac.export.gate import ExportError, ExportOptions, ParityError, refuse_a_failed_gate, success_gate
+from lac.export.parity import TOLERANCE, measure
+from lac.runtime.integrity import sha256_bytes
 
 C_TOLERANCE = TOLERANCE["onnx"]
 
@@ -44,9 +44,9 @@ def _source(
     """The float ONNX graph of a run directory (exported here, behind its own gate) or of a ``.onnx`` file, and the
     reference it is checked against; for ``int8`` from an ``.onnx`` file, the parity set and calibration take its
     dataset when it is on this machine (loaded for int8 only: a float32 export's parity set needs no data)."""
-    from export.artifact import _artifact, _restore_actor
-    from export.parity import parity_observations as draw
-    from runtime.backends import BackendError, OnnxBackend
+    from lac.export.artifact import _artifact, _restore_actor
+    from lac.export.parity import parity_observations as draw
+    from lac.runtime.backends import BackendError, OnnxBackend
 
     if source.is_file():
         try:
@@ -94,7 +94,7 @@ def _local_dataset_obs(dataset: str | None) -> np.ndarray | None:
 def _int8_calibration(dataset_obs: np.ndarray | None, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """The int8 C actor's calibration: 1,024 dataset observations (another draw than the parity set's), the states a
     deployed policy meets; without a dataset, the parity set's distribution (in-box random observations)."""
-    from export.artifact import calibration_observations
+    from lac.export.artifact import calibration_observations
 
     if dataset_obs is not None and len(dataset_obs):
         rng = np.random.default_rng(1)
@@ -128,7 +128,7 @@ class _Builds:
 
     def __call__(self, precision: str, figures: dict | None = None) -> tuple[str, str, Any]:
         """``(source, header, backend)`` of the actor in ``precision``; its description carries ``figures``."""
-        from runtime.native import NativeBackend, build, choose_compiler
+        from lac.runtime.native import NativeBackend, build, choose_compiler
 
         d = dict(self.desc, precision=precision, **(figures or {}))
         cal = self.ref.calibration if precision == "int8" else None
@@ -192,7 +192,7 @@ def _int8_gate(
 
 
 def _check_can_export(source: Path) -> None:
-    from runtime.native import find_compiler
+    from lac.runtime.native import find_compiler
 
     if not source.exists():
         raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
@@ -216,7 +216,22 @@ def export_c(
 
     Refused (nothing written) past ``options.tolerance`` (1e-5) against the reference for float32, or past
     ``options.max_success_drop`` of success against the float C actor over ``options.gate_episodes`` for int8.
-    ``block``: output channels per packed float32 weight block (64 for SIMD hosts, 16 on a Cortex-M).
+
+    Args:
+        source: A run directory (its actor is exported to ONNX first) or a deterministic family's ``.onnx``.
+        out: The ``.c`` file to write (its ``.h`` beside it); default ``policy.c`` beside the source.
+        options: The gates and the quantization ([`ExportOptions`][lac.export.gate.ExportOptions]).
+        checkpoint_file: A checkpoint of the run other than its latest.
+        opset: The ONNX opset of the intermediate graph.
+        block: Output channels per packed float32 weight block (64 for SIMD hosts, 16 on a Cortex-M).
+
+    Returns:
+        ``(c_path, metadata)``: the written source and its description (``lac.load`` reads the ``.c``).
+
+    Raises:
+        CExportError: The source is a generative family's artifact (it takes noise) or cannot be converted.
+        ParityError: The C actor's actions differ from the reference past the tolerance.
+        QuantizationGateError: The int8 C actor loses more success than allowed.
     """
     opts, source = options or ExportOptions(), Path(source)
     _check_can_export(source)

@@ -1,6 +1,6 @@
 """The float32 C actor's kernels: weights packed in blocks of output channels, elementwise passes a compiler
 vectorises, the project's own tanh; `float_program` turns a read graph into the body, arrays and buffers
-that `export.c_actor.generate` wraps (the int8 actor's are `export.c_int8`'s).
+that `lac.export.c_actor.generate` wraps (the int8 actor's are `lac.export.c_int8`'s).
 
 A dense layer's weights are ``[block][input][outputs in block]``: its inner loop is a contiguous multiply-add over
 one block of outputs, which gcc and clang vectorise without reassociation (no -ffast-math) and keep in registers
@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from export.onnx_graph import CExportError, _Op
+from lac.export.onnx_graph import CExportError, _Op
 
 # tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (beyond: +-1, where float tanh is 1 within 3e-8). The
 # coefficients were fitted here by weighted linear least squares on Chebyshev nodes (float64); in

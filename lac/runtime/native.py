@@ -7,7 +7,7 @@ compiler and its flags), and serves the library. A library from that cache, or o
 `build`, loads directly (``lac.load("policy.so")``) with the JSON record beside it, which holds its
 digest. The C function keeps no state, so the library is shared by every thread; each thread has its own
 input and output rows, and the GIL is released for the call. One observation goes through the fastcall
-extension (``runtime.fastcall``: the observation's buffer straight to ``lac_act``, one C call) where it builds,
+extension (``lac.runtime.fastcall``: the observation's buffer straight to ``lac_act``, one C call) where it builds,
 else through ctypes (a copy into a bound row, the call, a copy out); batches always through ctypes.
 """
 
@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
-from runtime import fastcall
-from runtime.backends import Act1, BackendError, _PerThread, _read, sidecar_path
-from runtime.compilers import (
+from lac.runtime import fastcall
+from lac.runtime.backends import Act1, BackendError, _PerThread, _read, sidecar_path
+from lac.runtime.compilers import (
     BASE_FLAGS,
     cache_dir,
     choose_compiler,
@@ -41,7 +41,7 @@ from runtime.compilers import (
     header_of,
     native_flags,
 )
-from runtime.integrity import IntegrityError, c_digest_state, json_digest_ok, seal_json, sha256_bytes
+from lac.runtime.integrity import IntegrityError, c_digest_state, json_digest_ok, seal_json, sha256_bytes
 
 NATIVE_FORMAT = "lac-native"
 _LOCK = threading.Lock()
@@ -177,7 +177,7 @@ def _check_library(path: Path) -> dict[str, Any]:
         raise BackendError(
             f"{path} was built for another machine ({record.get('machine')}, with -march=native for its CPU); "
             f"build it here from its .c (lac.load('policy.c')), or elsewhere with "
-            f"runtime.native.build(..., native=False) for any CPU of that architecture"
+            f"lac.runtime.native.build(..., native=False) for any CPU of that architecture"
         )
     digest = sha256_bytes(_read(path))
     if record.get("sha256") != digest:
@@ -190,7 +190,7 @@ def _check_library(path: Path) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=1)
 def _fastcall_module() -> ModuleType | None:
-    """The fastcall extension for this process (runtime.fastcall), built by the native backend's compiler."""
+    """The fastcall extension for this process (lac.runtime.fastcall), built by the native backend's compiler."""
     cc = find_compiler()
     return fastcall.binding(cc, compiler_id(cc) if cc else "", cache_dir())
 

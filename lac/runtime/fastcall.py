@@ -26,8 +26,8 @@ import threading
 from pathlib import Path
 from types import ModuleType
 
-from runtime.backends import sidecar_path
-from runtime.integrity import sha256_bytes
+from lac.runtime.backends import sidecar_path
+from lac.runtime.integrity import sha256_bytes
 
 FORMAT = "lac-fastcall"
 _NAME = "_lac_fastcall"
