@@ -74,7 +74,7 @@ BLOCKER = textwrap.dedent("""
 @pytest.mark.parametrize("fmt", ["onnx", "tflite"])
 def test_runtime_works_with_jax_flax_tensorflow_blocked(exported_runs, fmt):
     code = BLOCKER + textwrap.dedent(f"""
-        import numpy as np, lac, runtime
+        import numpy as np, lac, lac.runtime
         p = lac.load({str(exported_runs["lac-s"][fmt])!r})
         a = p.act(np.zeros(55))
         assert a.shape == (5,) and a.dtype == np.float32

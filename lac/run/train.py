@@ -14,7 +14,7 @@ import jax
 from lac import __version__
 from lac.algo.agent import LAC
 from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, Config, value_support
-from lac.data.dataset import NStepSampler
+from lac.data.dataset import NStepSampler, OfflineDataset
 from lac.data.loading import dataset_record, load_singletask
 from lac.data.names import parse
 from lac.data.trajectories import box_dict
@@ -34,7 +34,7 @@ class Run:
     cfg: Config
     agent: LAC
     env: object
-    train_data: object
+    train_data: OfflineDataset
     metadata: dict
 
     @classmethod
