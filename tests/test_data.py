@@ -273,7 +273,7 @@ def test_training_arrays_are_memory_mapped_from_a_cache_and_train_bit_identicall
     from lac.data import cache
     from lac.data.dataset import NStepSampler, OfflineDataset
     from lac.data.loading import dataset_info
-    from lac.run.train import Run
+    from lac.run.build import Run
 
     for p in tiny_data_dir.glob("puzzle-3x3-play-v0*"):
         shutil.copy(p, tmp_path / p.name)

@@ -262,7 +262,7 @@ def test_family_trains_resumes_bit_exactly_exports_and_acts_reproducibly(family_
 def test_a_cac_run_keeps_its_noise_schedule_when_extended(tiny_data_dir, tmp_path):
     """CAC's 2 -> N schedule spans the steps first planned; --resume --steps N does not stretch it."""
     from lac.config import make_config
-    from lac.run.bookkeeping import RunDirError
+    from lac.run.errors import RunDirError
     from lac.run.train import train
 
     cfg = make_config(
@@ -580,7 +580,7 @@ def test_rebrac_smooths_and_penalises_its_target_and_delays_its_actor(tiny_data_
 def test_a_trained_cac_run_also_exports_and_evaluates_its_one_pass_inference(family_runs):
     import lac
     from lac.export.artifact import export_policy
-    from lac.run.bookkeeping import RunDirError
+    from lac.run.errors import RunDirError
     from lac.run.train import restore
 
     straight, _ = family_runs["cac"]

@@ -16,7 +16,9 @@ import pytest
 from lac.config import make_config
 from lac.data.dataset import NStepSampler, OfflineDataset
 from lac.run import checkpoint
-from lac.run.online import MixedSampler, OnlineBuffer, OnlineError, finetune
+from lac.run.errors import OnlineError
+from lac.run.finetune import finetune
+from lac.run.online import MixedSampler, OnlineBuffer
 from lac.run.train import restore, train
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
@@ -229,7 +231,7 @@ def test_a_resume_mid_online_adds_no_evaluation(tmp_path, tiny_data_dir):
 
 
 def test_an_unfinished_run_and_a_changed_exploration_are_refused(tmp_path, tiny_data_dir):
-    from lac.run.bookkeeping import RunDirError
+    from lac.run.errors import RunDirError
 
     quiet = {"log": lambda *_: None}
     train(tiny(tiny_data_dir, steps=20), run_dir=tmp_path / "r", **quiet)
@@ -252,7 +254,7 @@ FT_SETTINGS = {"eval_episodes": 1, "eval_every": 1000, "log_every": 10, "checkpo
 # where a kill lands: (module, function, which call, a substring its arguments must hold)
 PHASES = {
     "copying the run": ("shutil", "copyfile", 1, ".msgpack"),  # the starting checkpoint's copy
-    "building the run": ("lac.run.train", "load_singletask", 1, ""),  # the dataset's load, before any step
+    "building the run": ("lac.run.build", "load_singletask", 1, ""),  # the dataset's load, before any step
     "the before-evaluation": ("lac.run.bookkeeping", "evaluate", 1, ""),  # the offline policy's, at step 30
     "the first online steps": ("lac.run.online", "OnlineCollector.step", 3, ""),  # before any online checkpoint
     "mid-online": ("lac.run.online", "OnlineCollector.step", 45, ""),  # after the checkpoint at step 70
@@ -319,7 +321,7 @@ def test_a_finetune_into_a_directory_that_is_not_a_run_is_refused(tmp_path, fine
     root, _ = finetuned
     (tmp_path / "busy").mkdir()
     (tmp_path / "busy" / "notes.txt").write_text("mine")
-    from lac.run.bookkeeping import RunDirError
+    from lac.run.errors import RunDirError
 
     with pytest.raises(RunDirError, match="not a run directory"):
         finetune(root / "offline", 10, tmp_path / "busy", log=lambda *_: None)

@@ -13,7 +13,7 @@ import pytest
 
 from lac.config import make_config
 from lac.run import checkpoint
-from lac.run.bookkeeping import DivergenceError, RunDirError
+from lac.run.errors import DivergenceError, RunDirError
 from lac.run.train import restore, train
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
@@ -405,7 +405,7 @@ def test_a_train_killed_before_its_first_checkpoint_starts_again_to_the_same_sta
     cli += ["--eval-episodes", "0", "--log-every", "10", "--checkpoint-every", "20", "--batch-size", "32"]
     cli += ["--no-progress", "--run-dir", str(out)]
     hook = {
-        "building the run": ("lac.run.train", "load_singletask"),
+        "building the run": ("lac.run.build", "load_singletask"),
         "before the first checkpoint": ("lac.run.bookkeeping", "Bookkeeping.log_metrics"),  # at step 10
     }[where]
     kill_at = str(Path(__file__).with_name("kill_at.py"))

@@ -135,20 +135,21 @@ class LAC:
             return None
         return lambda o, a: self.critic_side.q_unstacked(critic_params, o, a, self.cfg.q_agg)
 
-    def deployed_actor(self, state: TrainState):
-        """The actor parameters a policy acts with: the actor's, or its EMA copy (IDQL)."""
-        return state.actor_target if self.family.infer_with_target else state.actor_params
+    def deployed(self, state: TrainState):
+        """``(actor_params, critic_params or None)``: what every policy of a state acts with (evaluation, online
+        collection, export, the zoo): the actor's parameters or their EMA copy (IDQL), and the target critic for a
+        family that ranks candidates at inference (as IDQL's and CAC's codes do), else None."""
+        actor = state.actor_target if self.family.infer_with_target else state.actor_params
+        return actor, state.critic_target if self.family.critic_at_inference else None
 
     def scored_policy(self, state: TrainState):
         """``(obs, noise) -> (candidates, scores)``: what ``policy`` ranks, for a family that ranks candidates."""
-        actor_params, critic_params = self.deployed_actor(state), state.critic_target
+        actor_params, critic_params = self.deployed(state)
         return lambda obs, noise: self.family.scored(actor_params, obs, noise, self._inference_q(critic_params))
 
     def policy(self, state: TrainState):
-        """``(obs, noise) -> actions`` with the deployed parameters bound (noise None for deterministic); a
-        family that ranks candidates does so with the target critic, as IDQL's and CAC's codes do."""
-        actor_params = self.deployed_actor(state)
-        critic_params = state.critic_target if self.family.critic_at_inference else None  # as IDQL's, CAC's code
+        """``(obs, noise) -> actions`` with the deployed parameters bound (noise None for deterministic)."""
+        actor_params, critic_params = self.deployed(state)
         return lambda obs, noise=None: self.sample_actions(actor_params, obs, noise, critic_params)
 
     def jit_act(self):
@@ -162,8 +163,7 @@ class LAC:
         shape = self.family.noise_shape()
 
         def bind(state: TrainState, seed: int):
-            ap = self.deployed_actor(state)
-            cp = state.critic_target if self.family.critic_at_inference else None
+            ap, cp = self.deployed(state)
             if not shape:
                 return lambda o: np.asarray(fn(ap, cp, o, None))
             rng = np.random.default_rng(seed)

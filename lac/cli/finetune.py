@@ -19,7 +19,7 @@ OPTIONS = (
 
 
 def add(sub) -> None:
-    from lac.cli.train import _config_options
+    from lac.cli.train import config_options
 
     p = sub.add_parser(
         "finetune",
@@ -34,13 +34,13 @@ def add(sub) -> None:
     p.add_argument("run_dir", metavar="RUN_DIR", help="a finished run directory")
     p.add_argument("--online-steps", type=int, required=True, help="environment (and gradient) steps online")
     p.add_argument("--run-dir", default=None, dest="out", help="the new run directory (default RUN_DIR-online<N>)")
-    _config_options(p, only=OPTIONS)
+    config_options(p, only=OPTIONS)
 
 
 def run(args) -> int:
     import time
 
-    from lac.run.online import finetune
+    from lac.run.finetune import finetune
 
     settings = {k: getattr(args, k) for k in OPTIONS if getattr(args, k, None) is not None}
     t = time.time()

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 
-def _config_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
+def config_options(parser: argparse.ArgumentParser, only: tuple[str, ...] | None = None) -> None:
     """One ``--field`` option per Config field (or per field ``only`` names), typed from its annotation, its help
     the field's docstring (default: the preset's)."""
     import dataclasses
@@ -90,7 +90,7 @@ def add(sub) -> None:
         help="train these seeds (0-7, 0,2,5) as one vmapped state in one process, each into its own run "
         "directory (--run-dir with {seed}; default one per seed); with --resume RUN_DIR holding {seed}: resume them",
     )
-    _config_options(p)
+    config_options(p)
 
 
 def _given(args) -> dict:

@@ -219,7 +219,7 @@ class _Actor:
     noise: np.ndarray | None
 
 
-def _restore_actor(
+def restore_actor(
     run_dir: Path, checkpoint_file: str | Path | None, inference: dict | None, opts: ExportOptions
 ) -> _Actor:
     """The run's latest (or given) checkpoint, its recorded spaces and the parity set (checks what exports)."""
@@ -368,8 +368,8 @@ def export_policy(
     if fmt not in TOLERANCE:
         raise ExportError(f"unknown format {fmt!r}; choose onnx or tflite")
     run_dir = Path(run_dir)
-    a = _restore_actor(run_dir, checkpoint_file, inference, opts)
-    payload, metadata = _artifact(a, fmt, opts, opset, inference, f"{fmt} export of {run_dir}")
+    a = restore_actor(run_dir, checkpoint_file, inference, opts)
+    payload, metadata = build_artifact(a, fmt, opts, opset, inference, f"{fmt} export of {run_dir}")
     path = Path(out) if out is not None else default_artifact_path(run_dir, fmt, opts.quantize, inference)
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(path, payload)
@@ -378,7 +378,7 @@ def export_policy(
     return path, metadata
 
 
-def _artifact(
+def build_artifact(
     a: _Actor, fmt: str, opts: ExportOptions, opset: int, inference: dict | None, what: str
 ) -> tuple[bytes, dict]:
     """The artifact file's bytes (an ONNX graph carries its sealed description; a TFLite model's goes beside it) and

@@ -44,7 +44,7 @@ def _source(
     """The float ONNX graph of a run directory (exported here, behind its own gate) or of a ``.onnx`` file, and the
     reference it is checked against; for ``int8`` from an ``.onnx`` file, the parity set and calibration take its
     dataset when it is on this machine (loaded for int8 only: a float32 export's parity set needs no data)."""
-    from lac.export.artifact import _artifact, _restore_actor
+    from lac.export.artifact import build_artifact, restore_actor
     from lac.export.parity import parity_observations as draw
     from lac.runtime.backends import BackendError, OnnxBackend
 
@@ -70,8 +70,8 @@ def _source(
             source.read_bytes(), meta, engine.run, f"onnxruntime on {source.name}", obs, how, calibration, None
         )
     gate = ExportOptions(parity_n=parity_n)  # the float ONNX graph's own gate
-    a = _restore_actor(source, checkpoint_file, None, gate)  # (the run is restored once)
-    model, meta = _artifact(a, "onnx", gate, opset, None, f"onnx export of {source}")
+    a = restore_actor(source, checkpoint_file, None, gate)  # (the run is restored once)
+    model, meta = build_artifact(a, "onnx", gate, opset, None, f"onnx export of {source}")
     low, high = np.asarray(a.obs_space["low"], float), np.asarray(a.obs_space["high"], float)
     calibration = _int8_calibration(a.dataset_obs, low, high)
     return _Reference(model, meta, a.reference, "jax", a.obs, a.obs_source, calibration, source)

@@ -8,8 +8,8 @@ from pathlib import Path
 
 from lac.config import RESUME_SETTINGS, Config, make_config
 from lac.core.errors import UserError
+from lac.run.build import load_config
 from lac.run.records import final_score, read_jsonl
-from lac.run.train import load_config
 
 
 def _preset_config(cfg: Config) -> Config:

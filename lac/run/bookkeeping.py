@@ -9,32 +9,21 @@ import os
 import socket
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import jax
 
 from lac import __version__
 from lac.algo.agent import TrainState
 from lac.core.atomic import atomic_write_text
-from lac.core.errors import UserError
 from lac.core.evaluate import evaluate
 from lac.core.procs import source_commit
 from lac.data.dataset import NStepSampler
 from lac.data.own import to_env_action
-from lac.run import checkpoint
+from lac.run import checkpoint, online
+from lac.run.build import Run
+from lac.run.errors import DivergenceError, OnlineError, RunDirError
 from lac.run.records import final_return, final_score, plot_curves, truncate_jsonl
 from lac.run.tracking import Trackers
-
-if TYPE_CHECKING:
-    from lac.run.train import Run
-
-
-class DivergenceError(UserError):
-    """A loss became non-finite; the run stopped and kept its last good checkpoint."""
-
-
-class RunDirError(UserError):
-    pass
 
 
 def training_segment(run_dir: Path, start: int) -> dict:
@@ -76,10 +65,8 @@ class Bookkeeping:
     def online_phase(self):
         """The online collector (built at the first online step): its environment, buffer and batches."""
         if self.online is None:
-            from lac.run import online
-
             if self.run.env is None:
-                raise online.OnlineError(
+                raise OnlineError(
                     f"fine-tuning online needs an environment; {self.cfg.dataset} names none (give --eval-env ID)"
                 )
             data = self.run.train_data
@@ -214,8 +201,6 @@ class Bookkeeping:
         wall = self.wall_before + time.time() - self.t0 if wall is None else wall
         extra = {"sampler": self.sampler.get_state(), "evals": self.evals, "wall_seconds": wall}
         if self.online is not None:  # the buffer first, so a checkpoint never names a file not yet written
-            from lac.run import online
-
             extra["online"] = {
                 "buffer": online.save_buffer(self.ckpt_dir, step, self.online.buffer),
                 "collector": self.online.get_state(),

@@ -6,7 +6,8 @@ rows (an episode's states, then its final state, which is not a transition), so 
 `lac.data.dataset.nstep_indices` stop at an episode's end there as in the dataset. The buffer is bounded:
 when it is full its oldest whole episodes go. `MixedSampler` draws each batch uniformly from the offline and
 online transitions together (or half from each). `OnlineCollector` steps one environment with the current
-actor and its exploration noise and resets it on termination and truncation.
+actor and its exploration noise and resets it on termination and truncation. `lac.run.finetune` starts a
+fine-tune of a finished run; the bookkeeping (`lac.run.bookkeeping`) builds these at its first online step.
 
 Resume is exact: a checkpoint of the online phase saves the buffer (an ``.npz`` beside it, its sha256 in the
 checkpoint), the exploration generator and the episode counter; the environment's state is rebuilt by re-seeding
@@ -16,24 +17,17 @@ the current episode's reset and replaying its actions from the buffer, checked a
 from __future__ import annotations
 
 import hashlib
-import json
-import os
-import shutil
 from pathlib import Path
 
 import numpy as np
 
-from lac.core.atomic import atomic_savez, atomic_write_text, fsync_dir
-from lac.core.errors import UserError
+from lac.core.atomic import atomic_savez
 from lac.data.dataset import NStepSampler
 from lac.data.own import to_env_action
 from lac.run.checkpoint import CheckpointError, list_checkpoints, step_of
+from lac.run.errors import OnlineError
 
 _ARRAYS = ("observations", "actions", "rewards", "masks", "valids", "ends")
-
-
-class OnlineError(UserError):
-    """Fine-tuning that cannot go on: no environment, a buffer too small for an episode, a replay that differs."""
 
 
 class OnlineBuffer:
@@ -202,8 +196,7 @@ class OnlineCollector:
 
     def action(self, state) -> np.ndarray:
         """The actor's action at the current state with exploration, in [-1, 1]."""
-        ap = self.agent.deployed_actor(state)
-        cp = state.critic_target if self.agent.family.critic_at_inference else None
+        ap, cp = self.agent.deployed(state)
         z = self.rng.standard_normal((1, *self.noise_shape), dtype=np.float32) if self.noise_shape else None
         a = np.asarray(self.fn(ap, cp, self.obs, z), np.float32)
         if not self.noise_shape and self.cfg.online_noise > 0:
@@ -299,97 +292,3 @@ def prune_buffers(ckpt_dir: Path) -> None:
     for p in ckpt_dir.glob("online_*.npz"):
         if p.name not in kept:
             p.unlink(missing_ok=True)
-
-
-def finetune(
-    run_dir: str | Path,
-    online_steps: int,
-    out_dir: str | Path | None = None,
-    settings: dict | None = None,
-    log=print,
-) -> dict:
-    """Fine-tune a finished run online for ``online_steps`` more steps in a new run directory (default
-    ``RUN_DIR-online<N>``), which starts as a copy of the run's records and last checkpoint with the fine-tune's
-    whole plan in its config (``settings``: its exploration, buffer, sampling and bookkeeping), then trains as a
-    resumed run; the original run is left as it was. The new directory appears whole (`_stage`), so a kill at
-    any instant leaves no directory or one that ``lac train --resume`` continues online. Returns its summary."""
-    from lac.run import checkpoint
-    from lac.run.bookkeeping import RunDirError
-    from lac.run.train import load_config, resumed_config, train
-
-    src = _finetunable(run_dir)
-    cfg = load_config(src)
-    if online_steps < 1:
-        raise OnlineError("--online-steps must be >= 1")
-    found = checkpoint.list_checkpoints(src / "checkpoints")
-    last = checkpoint.step_of(found[-1]) if found else 0
-    if last < cfg.total_steps:
-        raise RunDirError(
-            f"{src} has trained {last} of its {cfg.total_steps} steps: finish it first (lac train --resume {src})"
-        )
-    out = Path(out_dir) if out_dir is not None else src.parent / f"{src.name}-online{online_steps}"
-    if (out / "config.json").exists():
-        raise RunDirError(f"{out} already holds a run; continue it with lac train --resume {out}")
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise RunDirError(
-            f"{out} exists and is not a run directory (no config.json): remove it or pick another --run-dir"
-        )
-    plan = resumed_config(cfg, src, {**(settings or {}), "online_steps": cfg.online_steps + online_steps}).validate()
-    meta = json.loads((src / "metadata.json").read_text()) if (src / "metadata.json").exists() else {}
-    meta["finetuned_from"] = {
-        "run_dir": str(src.resolve()),
-        "checkpoint": found[-1].name,
-        "step": last,
-        "sha256": checkpoint.digest(found[-1]),
-    }
-    _stage(src, out, found[-1], plan, meta)
-    log(f"fine-tuning {src} (step {last}) online for {online_steps} steps in {out}")
-    return train(run_dir=out, resume=True, log=log)
-
-
-def _stage(src: Path, out: Path, ckpt: Path, plan, meta: dict) -> None:
-    """Build the fine-tune's run directory under a hidden name beside ``out`` (its plan, the source's records, its
-    metadata, the starting checkpoint and any online buffer of that step), then rename it into place: ``out`` never
-    exists half-made, and never as a finished offline run. A staging left by a kill is started again."""
-    staging = out.parent / f".{out.name}.staging"
-    if staging.exists():
-        shutil.rmtree(staging)
-    (staging / "checkpoints").mkdir(parents=True)
-    for name in ("metrics.jsonl", "eval.jsonl"):
-        if (src / name).exists():
-            shutil.copyfile(src / name, staging / name)
-    shutil.copyfile(ckpt, staging / "checkpoints" / ckpt.name)
-    buffer = buffer_path(src / "checkpoints", step_of(ckpt))
-    if buffer.exists():  # a run fine-tuned before: its buffer goes on
-        shutil.copyfile(buffer, staging / "checkpoints" / buffer.name)
-    atomic_write_text(staging / "metadata.json", json.dumps(meta, indent=2) + "\n")
-    atomic_write_text(staging / "config.json", plan.to_json() + "\n")
-    os.replace(staging, out)  # (onto nothing, or onto an empty directory)
-    fsync_dir(out.parent)
-
-
-def _finetunable(run_dir: str | Path) -> Path:
-    """``run_dir`` as a path, or an error that says why a zoo entry or an exported policy cannot be fine-tuned (they
-    keep the actor alone; fine-tuning continues the critic too) and how to get a run that can."""
-    text, path = str(run_dir), Path(run_dir)
-    if text.startswith("zoo:"):
-        from lac.runtime.zoo import resolve
-
-        card = resolve(text).with_name("card.json")  # (an unknown name: the zoo's error, naming its entries)
-    elif path.is_file():
-        card = path.with_name("card.json")
-        if not card.exists():
-            raise OnlineError(
-                f"{text} is an exported policy: it holds the actor alone, and fine-tuning continues the critic, the "
-                f"targets and the optimisers too. Fine-tune the run directory it was exported from"
-            )
-    elif (path / "card.json").exists():
-        card = path / "card.json"
-    else:
-        return path
-    command = json.loads(card.read_text()).get("reproduce")
-    raise OnlineError(
-        f"{text} is a zoo entry: it ships the actor alone (the critic was set aside after training), and fine-tuning "
-        f"continues the critic, the targets and the optimisers too. Train its run again, then fine-tune that"
-        + (f": {command}" if command else "")
-    )

@@ -1,97 +1,24 @@
-"""The training loop (Algorithm 1): a run built from its config, its sampler, and the gradient steps between the
-bookkeeping's logs, evaluations and checkpoints (lac.run.bookkeeping)."""
+"""The training loop (Algorithm 1): a run built from its config (lac.run.build), its sampler, and the gradient
+steps between the bookkeeping's logs, evaluations and checkpoints (lac.run.bookkeeping); `restore` loads a run."""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm import tqdm
 
-from lac import __version__
-from lac.algo.agent import LAC
-from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, Config, value_support
-from lac.data.dataset import NStepSampler, OfflineDataset
-from lac.data.loading import dataset_record, load_singletask
-from lac.data.names import parse
-from lac.data.trajectories import box_dict
+from lac.config import INFERENCE_SETTINGS, Config
 from lac.run import checkpoint
-from lac.run.bookkeeping import Bookkeeping, RunDirError
+from lac.run.bookkeeping import Bookkeeping
+from lac.run.build import Run, load_config, make_sampler, open_run, previous_metadata
+from lac.run.errors import RunDirError
 from lac.run.records import write_csv
-
-
-def default_run_dir(cfg: Config) -> Path:
-    return Path("runs") / f"{cfg.env}-{cfg.preset}-seed{cfg.seed}"
-
-
-@dataclasses.dataclass
-class Run:
-    """Everything a run needs, built from a config (used by train, eval and export)."""
-
-    cfg: Config
-    agent: LAC
-    env: object
-    train_data: OfflineDataset
-    metadata: dict
-
-    @classmethod
-    def build(cls, cfg: Config, make_env: bool = True) -> Run:
-        if cfg.dataset is not None:
-            from lac.data.own import load_own
-
-            env, train_ds, info = load_own(cfg.dataset, cfg.eval_env, make_env=make_env)
-            env_id, num_subtasks, spaces = info["env_id"], 1, (info["observation_space"], info["action_space"])
-        else:
-            name = parse(cfg.env)  # once: the loader takes the parsed name
-            env, train_ds, _ = load_singletask(
-                name, cfg.data_dir, generate_missing=cfg.generate_data, make_env=make_env, with_val=False
-            )
-            env_id, num_subtasks = name.env_id, name.num_subtasks
-            spaces = (box_dict(env.observation_space), box_dict(env.action_space)) if env is not None else (None, None)
-        st = train_ds.stats()
-        v_min, v_max, reward_scale = value_support(cfg, st["reward_min"], st["reward_max"], num_subtasks)
-        agent = LAC(cfg, train_ds.obs_dim, train_ds.act_dim, v_min, v_max)
-        meta = {
-            "lac_version": __version__,
-            "jax_version": jax.__version__,
-            "device": str(jax.devices()[0]),
-            "env_id": env_id,
-            "dataset": cfg.dataset or cfg.env,
-            "dataset_stats": st,
-            **dataset_record(cfg.env, cfg.dataset, cfg.data_dir),  # which file it trained on (sha256, provenance)
-            "num_subtasks": num_subtasks,
-            "support": {"kind": cfg.support, "v_min": v_min, "v_max": v_max, "num_atoms": cfg.num_atoms},
-            "reward_scale": reward_scale,
-            "family": agent.family.describe(),
-            "critic": agent.critic_side.describe(agent.family.in_sample),
-            "obs_dim": train_ds.obs_dim,
-            "act_dim": train_ds.act_dim,
-            "observation_space": spaces[0],
-            "action_space": spaces[1],
-        }
-        if cfg.dataset is not None:
-            meta["defaults"] = {"gamma": cfg.gamma, "alpha": cfg.alpha, "source": "ENV_DEFAULTS['own'] unless given"}
-        return cls(cfg, agent, env, train_ds, meta)
-
-    def new_env(self):
-        """Another environment like ``env``, made the same way (the online phase's, a batched evaluation's)."""
-        if self.cfg.dataset is not None:
-            from lac.data.own import own_env
-
-            return own_env(self.cfg.dataset, self.cfg.eval_env)
-        from lac.core.evaluate import make_env
-
-        return make_env(self.metadata["env_id"])
-
-
-def load_config(run_dir: Path) -> Config:
-    path = Path(run_dir) / "config.json"
-    if not path.exists():
-        raise RunDirError(f"{run_dir} is not a run directory (no config.json)")
-    return Config.from_dict(json.loads(path.read_text()))
 
 
 def steps_to_boundary(step: int, total: int, most: int, intervals: tuple[int, ...]) -> int:
@@ -144,51 +71,119 @@ def train(
     if resume:
         state, start = book.resume(state, checkpoint_file)
     book.record_start(before, start)
-    update, fused = run.agent.jit_update(), run.agent.jit_fused_update()
-    intervals = (cfg.log_every, cfg.checkpoint_every) + ((cfg.eval_every,) if book.eval_episodes else ())
+    state = run_loop(Lanes.one(book), state, start)
+    return book.finish(state, start)
+
+
+@dataclasses.dataclass
+class Lanes:
+    """The runs one loop trains: one run's state, or the states of K seeds of one configuration stacked on a
+    leading axis and stepped by one vmapped update (lac.run.seeds). ``update`` takes one batch (of each seed),
+    ``fused`` a chunk of them (``lax.scan``)."""
+
+    books: list[Bookkeeping]
+    stacked: bool
+    update: Callable
+    fused: Callable
+
+    @classmethod
+    def one(cls, book: Bookkeeping) -> Lanes:
+        agent = book.run.agent
+        return cls([book], False, agent.jit_update(), agent.jit_fused_update())
+
+    @classmethod
+    def seeds(cls, books: list[Bookkeeping]) -> Lanes:
+        agent = books[0].run.agent  # (one agent: the seeds differ in their states and samplers only)
+        update = jax.jit(jax.vmap(agent.update), donate_argnums=(0,))
+        fused = jax.jit(lambda s, b: jax.lax.scan(jax.vmap(agent.update), s, b), donate_argnums=(0,))
+        return cls(books, True, update, fused)
+
+    def batch(self) -> dict:
+        """The next batch of each run (stacked on the seeds' axis)."""
+        if not self.stacked:
+            return self.books[0].batches.sample()
+        return stack_trees([b.sampler.sample() for b in self.books])
+
+    def batches(self, chunk: int) -> dict:
+        """The next ``chunk`` batches of each run: ``[chunk, ...]``, or ``[chunk, seed, ...]`` for seeds."""
+        if not self.stacked:
+            return self.books[0].sampler.sample_many(chunk)
+        many = [b.sampler.sample_many(chunk) for b in self.books]
+        return {key: np.stack([m[key] for m in many], axis=1) for key in many[0]}
+
+    def members(self, state, info):
+        """Each run's bookkeeping with its own state and diagnostics."""
+        if not self.stacked:
+            yield self.books[0], state, info
+            return
+        for i, book in enumerate(self.books):
+            yield book, take_tree(state, i), take_tree(info, i)
+
+
+def stack_trees(trees):
+    """Trees of one structure -> one tree of their leaves stacked on a new leading axis."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *trees)
+
+
+def take_tree(tree, i: int):
+    """Entry ``i`` of every leaf along the leading axis."""
+    return jax.tree_util.tree_map(lambda x: x[i], tree)
+
+
+def run_loop(lanes: Lanes, state, start: int):
+    """Algorithm 1's loop from step ``start`` to the run's last: gradient steps in calls that end at each log,
+    evaluation and checkpoint, where each run's bookkeeping sees its state. Returns the last state."""
+    cfg, first = lanes.books[0].cfg, lanes.books[0]
+    intervals = (cfg.log_every, cfg.checkpoint_every) + ((cfg.eval_every,) if first.eval_episodes else ())
     bar = progress_bar(cfg, start)
-    book.clock(start)
+    for book in lanes.books:
+        book.clock(start)
     try:
         step = start
         while step < cfg.total_steps:
-            state, info, chunk = _update_call(state, step, cfg, book, sampler, (update, fused), intervals, bar)
+            state, info, chunk = _update_call(state, step, cfg, lanes, intervals, bar)
             step += chunk
             if bar is not None:
                 bar.update(chunk)
             at_end = step == cfg.total_steps
-            if step % cfg.log_every == 0 or at_end:
-                book.log_metrics(
-                    state, info if chunk == 1 else jax.tree_util.tree_map(lambda v: v[-1], info), step, bar
-                )
-            if book.eval_episodes and (step % cfg.eval_every == 0 or at_end):
-                book.evaluate(state, step, bar)
-            if step % cfg.checkpoint_every == 0 or at_end:
-                book.save(state, step)
+            logs = step % cfg.log_every == 0 or at_end
+            evals = bool(first.eval_episodes) and (step % cfg.eval_every == 0 or at_end)
+            saves = step % cfg.checkpoint_every == 0 or at_end
+            if logs or evals or saves:
+                last = info if chunk == 1 else jax.tree_util.tree_map(lambda v: v[-1], info)  # a chunk's last step
+                for book, one, one_info in lanes.members(state, last):
+                    if logs:
+                        book.log_metrics(one, one_info, step, bar)
+                    if evals:
+                        book.evaluate(one, step, bar)
+                    if saves:
+                        book.save(one, step)
     finally:
         if bar is not None:
             bar.close()
-        write_csv(run_dir / "metrics.jsonl", run_dir / "metrics.csv")
-        book.trackers.flush()  # (closed by book.finish; flushed here when training stopped)
-        book.saver.wait()  # (also when training stopped: the last checkpoint reaches the disk)
-    return book.finish(state, start)
+        for book in lanes.books:
+            write_csv(book.run_dir / "metrics.jsonl", book.run_dir / "metrics.csv")
+            book.trackers.flush()  # (closed by book.finish; flushed here when training stopped)
+            book.saver.wait()  # (also when training stopped: the last checkpoint reaches the disk)
+    return state
 
 
-def _update_call(state, step: int, cfg: Config, book: Bookkeeping, sampler, updates, intervals, bar):
+def _update_call(state, step: int, cfg: Config, lanes: Lanes, intervals, bar):
     """``(state, info, steps)``: the next call of the update from ``step`` on; offline, as many steps as reach the
     next log, evaluation or checkpoint in one call: K = ``updates_per_call`` where K steps fit before it, else one;
-    online, one environment step and one gradient step on the mixed data."""
-    update, fused = updates
+    online (one run), one environment step and one gradient step on the mixed data."""
     if step >= cfg.steps:  # online fine-tuning: one environment step, then one gradient step on both data
+        (book,) = lanes.books
         if step == cfg.steps and book.eval_episodes and not any(e["step"] == step for e in book.evals):
             book.evaluate(state, step, bar)  # the offline policy's success, the "before" of the pair
         book.online_phase().step(state)
-        state, info = update(state, book.batches.sample())
+        state, info = lanes.update(state, lanes.batch())
         return state, info, 1
     chunk = steps_to_boundary(step, cfg.steps, cfg.updates_per_call, intervals)
     if chunk == 1:
-        state, info = update(state, sampler.sample())
+        state, info = lanes.update(state, lanes.batch())
     else:  # chunk steps in one call (each step's diagnostics stacked; a log reads the last)
-        state, info = fused(state, sampler.sample_many(chunk))
+        state, info = lanes.fused(state, lanes.batches(chunk))
     return state, info, chunk
 
 
@@ -196,95 +191,7 @@ def progress_bar(cfg: Config, start: int):
     """The training bar (None without ``progress``), starting at ``start``."""
     if not cfg.progress:
         return None
-    from tqdm import tqdm
-
     return tqdm(total=cfg.total_steps, initial=start, desc="train", unit="step", dynamic_ncols=True)
-
-
-def open_run(
-    cfg: Config | None,
-    run_dir: str | Path | None,
-    resume: bool,
-    steps: int | None,
-    progress: bool | None,
-    settings: dict | None,
-) -> tuple[Config, Path]:
-    """The run's config and directory: a new run's (never over an existing run), or a resumed run's saved config
-    with only ``RESUME_SETTINGS`` changed; the directory exists afterwards."""
-    if resume:
-        if run_dir is None:
-            raise RunDirError("resume needs the run directory")
-        cfg = load_config(Path(run_dir))
-    if cfg is None:
-        raise RunDirError("train needs a config (or resume=True with a run directory)")
-    settings = {**(settings or {}), **{k: v for k, v in (("steps", steps), ("progress", progress)) if v is not None}}
-    cfg = resumed_config(cfg, Path(run_dir) if resume and run_dir is not None else None, settings)
-    run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
-    if not resume and (run_dir / "config.json").exists():
-        raise RunDirError(
-            f"{run_dir} already holds a run; continue it with --resume {run_dir} or pick another --run-dir"
-        )
-    if not resume and cfg.family == "cac" and cfg.consistency_horizon is None:
-        cfg = dataclasses.replace(cfg, consistency_horizon=cfg.steps)  # the schedule is the first plan's
-    cfg.validate()
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return cfg, run_dir
-
-
-def resumed_config(cfg: Config, run_dir: Path | None, settings: dict) -> Config:
-    """``cfg`` as a resume of ``run_dir`` (or a fine-tune of it) may change it: only ``RESUME_SETTINGS`` and
-    ``ONLINE_SETTINGS``, and once its online steps have begun, only their number (``run_dir`` None: a new run)."""
-    not_free = sorted(set(settings) - set(RESUME_SETTINGS) - set(ONLINE_SETTINGS))
-    if not_free:
-        raise RunDirError(
-            f"a resumed run keeps what it learns; {not_free} cannot change (only {RESUME_SETTINGS + ONLINE_SETTINGS})"
-        )
-    if run_dir is not None:
-        check_online_settings(cfg, run_dir, settings)
-    return dataclasses.replace(cfg, **settings)
-
-
-def check_online_settings(cfg: Config, run_dir: str | Path, settings: dict) -> None:
-    """Once a run's online steps have begun, its exploration, buffer and sampling are fixed, and its offline steps
-    can no longer grow."""
-    done = checkpoint.last_step(Path(run_dir) / "checkpoints")
-    if done is None or done <= cfg.steps:
-        return
-    changed = sorted(k for k in (*ONLINE_SETTINGS[1:], "steps") if k in settings and settings[k] != getattr(cfg, k))
-    if changed:
-        raise RunDirError(
-            f"{run_dir} is fine-tuning online past its {cfg.steps} offline steps: {changed} cannot change now "
-            f"(only --online-steps can)"
-        )
-
-
-def make_sampler(run: Run) -> NStepSampler:
-    """The run's n-step batch sampler (Appendix B), seeded by the run's seed."""
-    cfg, family = run.cfg, run.agent.family
-    return NStepSampler(
-        run.train_data,
-        cfg.n_step,
-        cfg.gamma,
-        cfg.batch_size,
-        seed=cfg.seed,
-        reward_scale=run.metadata["reward_scale"],
-        action_clip=family.data_action_clip,
-        next_actions=family.needs_next_actions,
-    )
-
-
-def previous_metadata(run_dir: Path, run: Run) -> dict:
-    """A resumed run's recorded metadata ({} if none); refused when the dataset now gives another support."""
-    if not (run_dir / "metadata.json").exists():
-        return {}
-    before = json.loads((run_dir / "metadata.json").read_text())
-    if before.get("support") != run.metadata["support"] or before.get("reward_scale") != run.metadata["reward_scale"]:
-        raise RunDirError(
-            f"{run_dir} was trained with support {before.get('support')} and reward scale "
-            f"{before.get('reward_scale')}; the dataset now gives {run.metadata['support']} and "
-            f"{run.metadata['reward_scale']}. Was the dataset replaced? Resume with the original."
-        )
-    return before
 
 
 def restore(
@@ -308,8 +215,6 @@ def restore(
     Raises:
         RunDirError: No run or no checkpoint there, or an inference setting that may not change.
     """
-    from lac.config import INFERENCE_SETTINGS
-
     run_dir = Path(run_dir)
     cfg = load_config(run_dir)
     inference = {k: v for k, v in (inference or {}).items() if v is not None}
