@@ -25,6 +25,7 @@ import numpy as np
 import optax
 
 from lac.algo import losses
+from lac.algo.actors.base import LossInputs
 from lac.algo.agent import LAC
 from lac.config import make_config
 
@@ -62,9 +63,8 @@ def parts(agent: LAC, state, b, key, reps: int) -> dict[str, float]:
 
     def actor_step(s):
         q = lambda o, a: agent.q_value(s.critic_params, o, a)  # noqa: E731
-        inputs = {"q": q, "key": key, "target_params": s.actor_target, "step": s.step}
-        named = {k: inputs[k] for k in agent.loss_inputs}
-        return jax.value_and_grad(lambda p: fam.loss(p, b, **named), has_aux=True)(s.actor_params)
+        inputs = LossInputs(q=q, key=key, target_params=s.actor_target, step=s.step)
+        return jax.value_and_grad(lambda p: fam.loss(p, b, inputs), has_aux=True)(s.actor_params)
 
     actor = jax.jit(actor_step)
     opt = agent.optimizer()

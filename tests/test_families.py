@@ -137,7 +137,7 @@ def test_advantage_weighting_moves_mass_to_the_higher_q_mode():
     # AWAC's advantage: Q of the dataset action minus Q of the policy's action, both from the critic given
     a, a_pi = jnp.array([[0.5], [-0.5]]), jnp.array([[-0.2], [-0.2]])
     assert np.allclose(fawac.awac_advantage(q, OBS[:2], a, a_pi), [2.0, 0.0])
-    assert not fam.in_sample and fam.joint_update  # FQL's critic, FQL's update
+    assert not fam.traits.in_sample and fam.traits.actor_sees == "critic before update"  # FQL's critic, FQL's update
 
 
 @pytest.mark.slow
@@ -239,7 +239,7 @@ def test_family_trains_resumes_bit_exactly_exports_and_acts_reproducibly(family_
         assert "target critic" in meta["family"]["choices"] and "online" not in meta["family"]["choices"]
 
     path, desc = export_policy(straight, "onnx")
-    gain = run.agent.family.rounding_gain  # IDQL's sampler amplifies rounding by 1/sqrt(abar_T); the others: 1
+    gain = run.agent.family.traits.rounding_gain  # IDQL's sampler amplifies rounding by 1/sqrt(abar_T); the others: 1
     assert (gain > 2) == (fam == "idql") and desc["parity"]["tolerance"] == pytest.approx(1e-5 * gain)
     assert desc["family"] == fam and desc["parity"]["max_abs"] <= desc["parity"]["tolerance"]
     assert desc["noise"]["shape"] == list(run.agent.family.noise_shape())
@@ -336,7 +336,7 @@ def test_cac_samples_chains_and_its_critic_draws_among_them_by_softmax():
     params = fam.init(jax.random.PRNGKey(0), OBS[:1])
     obs = jnp.zeros((3, 1))
     noise = jax.random.normal(jax.random.PRNGKey(1), (3, 8, 4, 1))  # 2 chain rows + 2 rows for the draw (A = 1)
-    assert fam.noise_shape() == (8, 4, 1) and fam.critic_at_inference and fam.steps_at_inference == 2
+    assert fam.noise_shape() == (8, 4, 1) and fam.traits.ranks_at_inference and fam.traits.steps_at_inference == 2
     q = lambda o, a: -jnp.sum((a - 0.2) ** 2, axis=-1)  # noqa: E731
     chosen = np.asarray(fam.act(params, obs, noise, q))
     chains = np.asarray(fam.chain(params, obs[:, None, :] + jnp.zeros((8, 1)), noise[..., :2, :]))
@@ -351,7 +351,7 @@ def test_cac_samples_chains_and_its_critic_draws_among_them_by_softmax():
     one = _family("cac", num_samples=1, consistency_sample_steps=1)
     z = jax.random.normal(jax.random.PRNGKey(2), (3, 1, 1))
     direct = cac.consistency_fn(one._f(params), obs, cac.SIGMA_MAX * z[:, 0], jnp.float32(cac.SIGMA_MAX))
-    assert one.noise_shape() == (1, 1) and not one.critic_at_inference
+    assert one.noise_shape() == (1, 1) and not one.traits.ranks_at_inference
     assert np.allclose(one.act(params, obs, z), np.clip(direct, -1, 1))
 
 
@@ -389,9 +389,9 @@ def test_cacs_q_term_takes_a_random_critic_over_the_others_scale_and_its_critic_
 
     cfg = make_config("cac", env="puzzle-3x3-play-singletask-task1-v0")
     agent = LAC(cfg, 3, 2, -100.0, 0.0)
-    assert agent.family.critic_members_summed and agent.family.actor_q_agg == "members"
+    assert agent.family.traits.critic_members == "summed" and agent.family.traits.actor_q_agg == "members"
     assert agent.family.describe()["critic_members"] == "summed"
-    assert not LAC(make_config("fql", env=cfg.env), 3, 2, -100.0, 0.0).family.critic_members_summed
+    assert LAC(make_config("fql", env=cfg.env), 3, 2, -100.0, 0.0).family.traits.critic_members == "averaged"
     state = agent.init(0)
     obs, act, y = jnp.ones((4, 3)), jnp.zeros((4, 2)), jnp.full(4, -5.0)
     mean_loss, _ = agent.critic_side.loss(state.critic_params, obs, act, y)
@@ -430,7 +430,7 @@ def test_a_ranking_familys_gate_compares_its_candidates_and_scores_when_actions_
     # AVX-512 and AVX2 kernels round differently, 1.6e-5 against under 1e-5 for IDQL's candidates)
     from lac.export.parity import TOLERANCE
 
-    assert cand <= TOLERANCE["onnx"] * run.agent.family.rounding_gain and not (straight / "strict.onnx").exists()
+    assert cand <= TOLERANCE["onnx"] * run.agent.family.traits.rounding_gain and not (straight / "strict.onnx").exists()
 
 
 def test_the_own_critic_presets_take_the_fql_papers_values_and_the_lac_ones_table_6s():
@@ -628,23 +628,33 @@ def test_the_one_pass_artifact_is_plotted_with_its_own_evaluation_not_its_runs(f
     assert bench.run_score(chains)["score"] == pytest.approx(90.0)  # the run's artifact is unchanged
 
 
-def test_every_familys_loss_takes_only_what_it_reads():
-    """One family interface: ``loss(params, batch, <the LOSS_INPUTS it reads>)``; a parameter no family body reads
-    is not in its signature (read off each loss's source), and the agent passes each family exactly its names."""
+def test_every_family_has_one_loss_interface_and_its_traits_in_one_record():
+    """One family interface: ``loss(params, batch, inputs)`` with the fixed `LossInputs`; every answer the update
+    branches on is a field of the family's frozen `Traits` (no loose class attributes), and the table in
+    docs/families.md is generated from them."""
     import ast
+    import dataclasses
     import inspect
     import textwrap
+    from pathlib import Path
 
-    from lac.algo.actors import Family, make_family
+    from lac.algo.actors import FAMILY_CLASSES, make_family
+    from lac.algo.actors.base import Family, Traits
+    from lac.cli.reference import families_table
     from lac.config import FAMILIES, make_config
 
+    assert set(FAMILY_CLASSES) == set(FAMILIES)
+    fields = {f.name for f in dataclasses.fields(Traits)}
     for name in FAMILIES:
         preset = {"deterministic": "lac-s"}.get(name, name)
         fam = make_family(make_config(preset, env="puzzle-3x3-play-singletask-task1-v0"), 5)
         assert type(fam).loss is not Family.loss, name
         fn = ast.parse(textwrap.dedent(inspect.getsource(type(fam).loss))).body[0]
-        params = [a.arg for a in fn.args.args][1:]  # without self
-        read = {n.id for n in ast.walk(fn) if isinstance(n, ast.Name) and isinstance(n.ctx, ast.Load)}
-        assert params[:2] == ["params", "batch"] and not fn.args.kwonlyargs and fn.args.kwarg is None, name
-        assert all(p in read for p in params), f"{name}.loss takes {[p for p in params if p not in read]} unread"
-        assert fam.loss_inputs() == tuple(params[2:]) and set(params[2:]) <= set(Family.LOSS_INPUTS), name
+        assert [a.arg for a in fn.args.args] == ["self", "params", "batch", "inputs"], name
+        assert isinstance(fam.traits, Traits), name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            fam.traits.actor_every = 3  # type: ignore[misc]
+        loose = {k for c in type(fam).__mro__ for k in vars(c) if k in fields or k in ("in_sample", "joint_update")}
+        assert not loose, f"{name}: {loose} outside its Traits"
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "families.md").read_text()
+    assert families_table() in doc, "regenerate the table: python -m lac.cli.reference --families (docs/families.md)"

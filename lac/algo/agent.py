@@ -18,6 +18,7 @@ import optax
 
 from lac.algo import losses
 from lac.algo.actors import make_family
+from lac.algo.actors.base import LossInputs, clipped
 from lac.algo.critics import Critic
 from lac.algo.networks import count_params
 
@@ -69,10 +70,6 @@ class LAC:
     def family(self):
         return make_family(self.cfg, self.act_dim)
 
-    @functools.cached_property
-    def loss_inputs(self) -> tuple[str, ...]:
-        return self.family.loss_inputs()
-
     @property
     def critic(self):
         return self.critic_side.module
@@ -88,8 +85,6 @@ class LAC:
 
     def optimizer(self):
         """The critic's (and IQL value's) optimiser: Adam, behind the config's gradient clip if any."""
-        from lac.algo.actors import clipped
-
         return clipped(self.cfg, optax.adam(self.cfg.lr))
 
     def init(self, seed: int) -> TrainState:
@@ -100,7 +95,8 @@ class LAC:
         critic_params = self.critic.init(k_critic, obs, act)["params"]
         actor_params = self.family.init(k_actor, obs)
         opt, actor_opt = self.optimizer(), self.family.actor_optimizer()
-        value_params = self.critic_side.value_module.init(k_value, obs)["params"] if self.family.in_sample else {}
+        in_sample = self.family.traits.in_sample
+        value_params = self.critic_side.value_module.init(k_value, obs)["params"] if in_sample else {}
         return TrainState(
             step=jnp.zeros((), jnp.int32),
             critic_params=critic_params,
@@ -117,7 +113,7 @@ class LAC:
 
     def param_counts(self, state: TrainState) -> dict[str, int]:
         counts = {"critic": count_params(state.critic_params), "actor": count_params(state.actor_params)}
-        if self.family.in_sample:
+        if self.family.traits.in_sample:
             counts["value"] = count_params(state.value_params)
         return counts
 
@@ -131,7 +127,7 @@ class LAC:
         return self.family.act(actor_params, obs, noise, self._inference_q(critic_params))
 
     def _inference_q(self, critic_params):
-        if not self.family.critic_at_inference:
+        if not self.family.traits.ranks_at_inference:
             return None
         return lambda o, a: self.critic_side.q_unstacked(critic_params, o, a, self.cfg.q_agg)
 
@@ -139,8 +135,8 @@ class LAC:
         """``(actor_params, critic_params or None)``: what every policy of a state acts with (evaluation, online
         collection, export, the zoo): the actor's parameters or their EMA copy (IDQL), and the target critic for a
         family that ranks candidates at inference (as IDQL's and CAC's codes do), else None."""
-        actor = state.actor_target if self.family.infer_with_target else state.actor_params
-        return actor, state.critic_target if self.family.critic_at_inference else None
+        actor = state.actor_target if self.family.traits.deployed == "actor target" else state.actor_params
+        return actor, state.critic_target if self.family.traits.ranks_at_inference else None
 
     def scored_policy(self, state: TrainState):
         """``(obs, noise) -> (candidates, scores)``: what ``policy`` ranks, for a family that ranks candidates."""
@@ -174,7 +170,7 @@ class LAC:
 
     def target(self, state: TrainState, batch, value_params, key) -> jnp.ndarray:
         """Lines 4-5: y = G + gamma^m * mask * q_next, q_next = Q_target(s', a') or, in-sample, V(s')."""
-        if self.family.in_sample:
+        if self.family.traits.in_sample:
             q_next = self.critic_side.value(value_params, batch["next_observations"])
         else:
             q_target = lambda o, a, agg=self.cfg.q_agg: self.q_value(state.critic_target, o, a, agg)  # noqa: E731
@@ -206,7 +202,7 @@ class LAC:
 
     def value_step(self, state: TrainState, batch):
         """IQL's V(s) toward the expectile of Q_target(s, a) over dataset actions (the in-sample families only)."""
-        if not self.family.in_sample:
+        if not self.family.traits.in_sample:
             return state.value_params, state.value_opt, {}
         obs = batch["observations"]
         q_data = self.q_value(state.critic_target, obs, batch["actions"], self.cfg.q_agg)
@@ -219,7 +215,7 @@ class LAC:
     def critic_step(self, state: TrainState, batch, y):
         """Lines 6-7: the TD loss against the fixed target y (categorical eq. 10, or MSE), one optimiser step."""
         loss = self.critic_side.loss
-        if self.family.critic_members_summed:  # CAC's code: the sum of its critics' MSEs (it matters under a clip)
+        if self.family.traits.critic_members == "summed":  # CAC's code: its critics' MSEs summed (matters under a clip)
             loss = scaled_loss(loss, self.cfg.critic_ensemble)
         (_, info), grads = jax.value_and_grad(loss, has_aux=True)(
             state.critic_params, batch["observations"], batch["actions"], y
@@ -231,17 +227,14 @@ class LAC:
         """Line 8: the family's objective through the just-updated critic (a family run as one joint loss, FQL's
         code, sees the critic before it), one optimiser step; a delayed actor's gradients are zero off its turn."""
         fam = self.family
-        q_params = state.critic_params if fam.joint_update else critic_params
-        inputs = {
-            "q": lambda o, a: self.q_value(q_params, o, a, fam.actor_q_agg),
-            "key": key,
-            "target_params": state.actor_target,
-            "step": state.step,
-        }
-        named = {k: inputs[k] for k in self.loss_inputs}
-        (loss, info), grads = jax.value_and_grad(lambda p: fam.loss(p, batch, **named), has_aux=True)(
-            state.actor_params
+        q_params = state.critic_params if fam.traits.actor_sees == "critic before update" else critic_params
+        inputs = LossInputs(
+            q=lambda o, a: self.q_value(q_params, o, a, fam.traits.actor_q_agg),
+            key=key,
+            target_params=state.actor_target,
+            step=state.step,
         )
+        (loss, info), grads = jax.value_and_grad(lambda p: fam.loss(p, batch, inputs), has_aux=True)(state.actor_params)
         turn = self.actor_turn(state)
         if turn is not None:  # (Adam still moves it between its steps)
             grads = jax.tree_util.tree_map(lambda g: jnp.where(turn, g, jnp.zeros_like(g)), grads)
@@ -254,7 +247,7 @@ class LAC:
         fam = self.family
         critic_target = losses.polyak(state.critic_target, critic_params, self.cfg.tau)
         actor_target = fam.update_actor_target(
-            state.step, state.actor_target, actor_params, fam.actor_tau or self.cfg.tau
+            state.step, state.actor_target, actor_params, fam.traits.actor_tau or self.cfg.tau
         )
         turn = self.actor_turn(state)
         if turn is None:
@@ -265,7 +258,7 @@ class LAC:
     def actor_turn(self, state: TrainState):
         """Whether this step is the actor's (ReBRAC's delayed actor), or None when every step is."""
         fam = self.family
-        return (state.step + 1) % fam.actor_every == 0 if fam.actor_every > 1 else None
+        return (state.step + 1) % fam.traits.actor_every == 0 if fam.traits.actor_every > 1 else None
 
     @staticmethod
     def first_bad(state: TrainState, info: dict) -> jnp.ndarray:

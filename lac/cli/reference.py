@@ -1,4 +1,5 @@
-"""Write every `lac` command's --help as one Markdown page: ``python -m lac.cli.reference > docs/cli.md``.
+"""Write every `lac` command's --help as one Markdown page: ``python -m lac.cli.reference > docs/cli.md``; with
+``--families``, the table of every actor family's traits that docs/families.md holds.
 
 tests/test_docs.py checks that every command, option and help text of the CLI is on that page, so it cannot drift.
 """
@@ -19,6 +20,17 @@ def _commands(parser: argparse.ArgumentParser, name: str = "lac"):
         if isinstance(action, argparse._SubParsersAction):
             for sub_name, sub in action.choices.items():
                 yield from _commands(sub, f"{name} {sub_name}")
+
+
+def families_table() -> str:
+    """Every family's traits (lac.algo.actors.base.Traits) as its own preset runs it, on the default environment."""
+    from lac.algo.actors import make_family, traits_table
+    from lac.config import FAMILIES, make_config
+
+    preset = {"deterministic": "td3bc"}
+    rows = [(f"{name} (`{preset.get(name, name)}`)", make_family(make_config(preset.get(name, name)), 5))
+            for name in FAMILIES]  # fmt: skip
+    return traits_table(rows)
 
 
 def reference_markdown() -> str:
@@ -45,4 +57,4 @@ def reference_markdown() -> str:
 
 
 if __name__ == "__main__":
-    sys.stdout.write(reference_markdown())
+    sys.stdout.write(families_table() if sys.argv[1:] == ["--families"] else reference_markdown())

@@ -267,13 +267,13 @@ def _float_artifact(
     seconds = time.time() - t0
     parity = measure(a.reference, runner, a.obs, noise=a.noise)
     # a sampler that divides by sqrt(alpha_t) (IDQL's) amplifies the engines' float32 rounding by its gain
-    gain = float(family.rounding_gain)
+    gain = float(family.traits.rounding_gain)
     tol = TOLERANCE[fmt] * gain if opts.tolerance is None else float(opts.tolerance)
     parity.update(tolerance=tol, source=a.obs_source)
     if gain != 1.0 and opts.tolerance is None:
         parity["tolerance_gain"] = gain
     passed = parity["max_abs"] <= tol
-    if not passed and family.critic_at_inference and a.noise is not None:  # a flip at a near-tie of two scores?
+    if not passed and family.traits.ranks_at_inference and a.noise is not None:  # a flip at a near-tie of two scores?
         scored = _scored_fn(a.run, a.state, a.act_space)
         _, scored_runner = _convert(scored, fmt, a.run.agent.obs_dim, opset, noise_shape=noise_shape)
         parity["selection"] = selection_parity(
@@ -414,7 +414,7 @@ def _metadata(a: _Actor, fmt: str, parity: dict, seconds: float, quantize: str |
         "preset": run.cfg.preset,
         "actor_hidden": list(run.cfg.actor_hidden),
         "family": family.name,
-        "steps_at_inference": int(family.steps_at_inference),
+        "steps_at_inference": int(family.traits.steps_at_inference),
         "noise": {
             "input_name": NOISE_NAME,
             "shape": list(noise_shape),
@@ -423,7 +423,7 @@ def _metadata(a: _Actor, fmt: str, parity: dict, seconds: float, quantize: str |
         }
         if noise_shape
         else None,
-        "critic_in_graph": bool(family.critic_at_inference),
+        "critic_in_graph": bool(family.traits.ranks_at_inference),
         # inference settings other than the trained ones (lac export --num-samples/--consistency-sample-steps)
         "inference": {k: v for k, v in (inference or {}).items() if v is not None} or None,
         "training_step": a.step,

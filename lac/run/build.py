@@ -64,7 +64,7 @@ class Run:
             "support": {"kind": cfg.support, "v_min": v_min, "v_max": v_max, "num_atoms": cfg.num_atoms},
             "reward_scale": reward_scale,
             "family": agent.family.describe(),
-            "critic": agent.critic_side.describe(agent.family.in_sample),
+            "critic": agent.critic_side.describe(agent.family.traits.in_sample),
             "obs_dim": train_ds.obs_dim,
             "act_dim": train_ds.act_dim,
             "observation_space": spaces[0],
@@ -156,8 +156,8 @@ def make_sampler(run: Run) -> NStepSampler:
         cfg.batch_size,
         seed=cfg.seed,
         reward_scale=run.metadata["reward_scale"],
-        action_clip=family.data_action_clip,
-        next_actions=family.needs_next_actions,
+        action_clip=family.traits.data_action_clip,
+        next_actions=family.traits.next_actions,
     )
 
 

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lac.algo.actors import Generative, clip_action
+from lac.algo.actors.base import Generative, LossInputs, Traits, clip_action
 from lac.algo.actors.idql import per_candidate, select_best, step_noise
 
 SIGMA_MIN, SIGMA_MAX, SIGMA_DATA, RHO = 0.002, 80.0, 0.5, 7.0
@@ -80,8 +80,6 @@ class CAC(Generative):
     actor."""
 
     name = "cac"
-    actor_q_agg = "members"  # the actor's Q term takes one critic at random (normalised_q)
-    critic_members_summed = True  # the critic loss is the sum of its two MSEs, then the clip at 5
     choices = (
         "consistency training (scaled, 2 -> N levels, the ramp restarting every consistency_horizon steps) - "
         "alpha * Q_i / stopgrad(mean |Q_j|), i a random critic and j the other; the critic loss the sum of the "
@@ -90,13 +88,13 @@ class CAC(Generative):
         "one of num_samples multistep samples drawn by softmax of the target critic's Q"
     )
 
-    @property
-    def steps_at_inference(self):
-        return self.cfg.consistency_sample_steps
-
-    @property
-    def critic_at_inference(self):
-        return self.cfg.num_samples > 1
+    def make_traits(self) -> Traits:
+        return Traits(
+            actor_q_agg="members",  # the actor's Q term takes one critic at random (normalised_q)
+            critic_members="summed",  # the critic loss is the sum of its two MSEs, then the clip at 5
+            steps_at_inference=self.cfg.consistency_sample_steps,
+            ranks_at_inference=self.cfg.num_samples > 1,
+        )
 
     @property
     def race_rows(self) -> int:
@@ -166,8 +164,9 @@ class CAC(Generative):
             lambda t, o: jnp.where(move, EMA_DECAY * t + (1.0 - EMA_DECAY) * o, t), target, online
         )
 
-    def loss(self, params, batch, q, key, target_params, step):
+    def loss(self, params, batch, inputs: LossInputs):
         """CAC's actor loss: consistency BC - eta * Q_i(s, pi(s, z)) / stopgrad(mean |Q_j|)."""
+        q, key, target_params, step = inputs.q, inputs.key, inputs.target_params, inputs.step
         obs, actions = batch["observations"], batch["actions"]
         k_bc, k_z, k_i = jax.random.split(key, 3)
         n = num_levels(step, self.cfg.consistency_horizon or self.cfg.steps, self.cfg.consistency_steps)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from lac.algo import losses
-from lac.algo.actors import Family
+from lac.algo.actors.base import Family, LossInputs
 from lac.algo.networks import make_actor
 
 
@@ -26,8 +26,9 @@ class DPG(Family):
         """Line 4: a' = pi_target(s_{t+n})."""
         return self.act(target_params, obs)
 
-    def loss(self, params, batch, q):
+    def loss(self, params, batch, inputs: LossInputs):
         """Line 8: DPG with a BC term (eq. 5) through the (just updated) critic."""
+        q = inputs.q
         pi = self.act(params, batch["observations"])
         return losses.actor_dpg_bc(
             q(batch["observations"], pi), pi, batch["actions"], self.cfg.alpha, self.cfg.actor_loss

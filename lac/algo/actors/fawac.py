@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from lac.algo.actors import FQL_ACTION_CLIP, Generative
+from lac.algo.actors.base import FQL_ACTION_CLIP, Generative, LossInputs, Traits
 from lac.algo.actors.fql import euler_flow, flow_matching_loss
 
 MAX_WEIGHT = 100.0  # exp(beta * A) is clipped here, as in AWR/IQL implementations
@@ -39,17 +39,17 @@ class FAWAC(Generative):
         "+-(1 - 1e-5), as the FQL repository"
     )
     glorot = True
-    joint_update = True
-    data_action_clip = FQL_ACTION_CLIP
 
-    @property
-    def steps_at_inference(self):
-        return self.cfg.flow_steps
+    def make_traits(self) -> Traits:
+        return Traits(
+            actor_sees="critic before update", data_action_clip=FQL_ACTION_CLIP, steps_at_inference=self.cfg.flow_steps
+        )
 
     def act(self, params, obs, noise, q=None):
         return euler_flow(self.field(params), obs, noise, self.cfg.flow_steps)
 
-    def loss(self, params, batch, q, key):
+    def loss(self, params, batch, inputs: LossInputs):
+        q, key = inputs.q, inputs.key
         obs, actions = batch["observations"], batch["actions"]
         k_bc, k_pi = jax.random.split(key)
         a_pi = jax.lax.stop_gradient(self.sample(params, obs, k_pi))

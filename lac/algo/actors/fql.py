@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from lac.algo.actors import FQL_ACTION_CLIP, Generative, clip_action
+from lac.algo.actors.base import FQL_ACTION_CLIP, Generative, LossInputs, Traits, clip_action
 
 
 def flow_matching_loss(velocity, obs, actions, key, weights=None):
@@ -39,8 +39,9 @@ class FQL(Generative):
         "FQL repository"
     )
     glorot = True
-    joint_update = True
-    data_action_clip = FQL_ACTION_CLIP
+
+    def make_traits(self) -> Traits:
+        return Traits(actor_sees="critic before update", data_action_clip=FQL_ACTION_CLIP)
 
     def init(self, key, obs):
         kf, ko = jax.random.split(key)
@@ -56,8 +57,9 @@ class FQL(Generative):
     def act(self, params, obs, noise, q=None):
         return clip_action(self.net.apply({"params": params["onestep"]}, obs, noise))
 
-    def loss(self, params, batch, q, key):
+    def loss(self, params, batch, inputs: LossInputs):
         """FQL's actor loss: flow BC + alpha * ||mu(s, z) - flow(s, z)||^2 - Q(s, mu(s, z))."""
+        q, key = inputs.q, inputs.key
         obs, actions = batch["observations"], batch["actions"]
         k_bc, k_z = jax.random.split(key)
         bc = flow_matching_loss(self.velocity(params), obs, actions, k_bc)

@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from lac.algo.actors import Generative, clip_action, clipped
+from lac.algo.actors.base import Generative, LossInputs, Traits, clip_action, clipped
 
 
 def vp_schedule(steps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> np.ndarray:
@@ -78,10 +78,18 @@ class IDQL(Generative):
         "Q toward G + gamma^n V(s'), V by expectile regression on Q_target (in-sample); inference: argmax of "
         "the target critic over num_samples candidates"
     )
-    in_sample = True
-    critic_at_inference = True
-    actor_tau = IDQL_ACTOR_TAU
-    infer_with_target = True
+
+    def make_traits(self) -> Traits:
+        return Traits(
+            bootstrap="value",
+            actor_tau=IDQL_ACTOR_TAU,
+            deployed="actor target",
+            ranks_at_inference=True,
+            steps_at_inference=self.cfg.diffusion_steps,
+            # 1 / sqrt(abar_T): each step divides by sqrt(alpha_t), so an error in the first steps' x grows by
+            # their product (12.5 at T = 5)
+            rounding_gain=float(1.0 / np.sqrt(np.prod(1.0 - vp_schedule(self.cfg.diffusion_steps)))),
+        )
 
     @property
     def net(self):
@@ -94,16 +102,6 @@ class IDQL(Generative):
         import optax
 
         return clipped(self.cfg, optax.adamw(optax.cosine_decay_schedule(self.cfg.lr, IDQL_DECAY_STEPS)))
-
-    @property
-    def steps_at_inference(self):
-        return self.cfg.diffusion_steps
-
-    @property
-    def rounding_gain(self):
-        """1 / sqrt(abar_T): each step divides by sqrt(alpha_t), so an error in the first steps' x grows by
-        their product (12.5 at T = 5); the export's parity tolerance is scaled by it."""
-        return float(1.0 / np.sqrt(np.prod(1.0 - vp_schedule(self.cfg.diffusion_steps))))
 
     def noise_shape(self):
         return (self.cfg.num_samples, self.cfg.diffusion_steps, self.act_dim)
@@ -119,7 +117,8 @@ class IDQL(Generative):
     def act(self, params, obs, noise, q=None):
         return select_best(*self.scored(params, obs, noise, q))
 
-    def loss(self, params, batch, key):
+    def loss(self, params, batch, inputs: LossInputs):
+        key = inputs.key
         k_drop, k_ddpm = jax.random.split(key)
         net = self.net
 

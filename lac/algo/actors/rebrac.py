@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from lac.algo import losses
-from lac.algo.actors import FQL_ACTION_CLIP, clip_action
+from lac.algo.actors.base import FQL_ACTION_CLIP, LossInputs, Traits, clip_action
 from lac.algo.actors.deterministic import DPG
 
 TARGET_NOISE, TARGET_NOISE_CLIP = 0.2, 0.5  # TD3's target-policy smoothing (actor_noise, actor_noise_clip)
@@ -37,20 +37,22 @@ class ReBRAC(DPG):
         "(0.2, 0.5); actor and targets updated every 2nd step; one joint update; Glorot-uniform kernels, the "
         "actor's last at scale 0.01; dataset actions clipped to +-(1 - 1e-5), as the FQL repository"
     )
-    joint_update = True
-    actor_every = 2
-    data_action_clip = FQL_ACTION_CLIP
-    needs_next_actions = True
 
-    @property
-    def actor_q_agg(self):
-        return self.cfg.q_agg
+    def make_traits(self) -> Traits:
+        return Traits(
+            actor_sees="critic before update",
+            actor_every=2,
+            data_action_clip=FQL_ACTION_CLIP,
+            next_actions=True,
+            actor_q_agg=self.cfg.q_agg,
+        )
 
     def bootstrap(self, q_target, params, target_params, batch, key):
         obs = batch["next_observations"]
         a_next = smoothed_target_action(self.act(target_params, obs), key)
         return penalised_next_q(q_target(obs, a_next), a_next, batch["next_actions"], self.cfg.alpha_critic)
 
-    def loss(self, params, batch, q):
+    def loss(self, params, batch, inputs: LossInputs):
+        q = inputs.q
         pi = self.act(params, batch["observations"])
         return losses.actor_dpg_bc(q(batch["observations"], pi), pi, batch["actions"], self.cfg.alpha, "rebrac")
