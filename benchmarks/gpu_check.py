@@ -80,12 +80,16 @@ def updates(presets: list[str], k: int, steps: int, tiny: bool) -> dict:
         agent = agent_for(preset, tiny)
         rng = np.random.default_rng(0)
         one, _ = rate(
-            agent.jit_update(), agent.init(0), random_batch(rng, 256, (), agent.family.traits.next_actions), steps, 1
+            agent.jit_update(),
+            agent.init(0),
+            random_batch(rng, 256, (), agent.family.traits.needs_next_actions),
+            steps,
+            1,
         )
         fused, _ = rate(
             agent.jit_fused_update(),
             agent.init(0),
-            random_batch(rng, 256, (k,), agent.family.traits.next_actions),
+            random_batch(rng, 256, (k,), agent.family.traits.needs_next_actions),
             max(1, steps // k),
             k,
         )

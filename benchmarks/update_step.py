@@ -68,7 +68,7 @@ def time_update(preset: str, steps: int) -> tuple[float, float, float]:
     cfg = make_config(preset, env="puzzle-3x3-play-singletask-task1-v0")
     agent = LAC(cfg, OBS, ACT, -1800.0, 0.0)
     state = agent.init(0)
-    b = batch(np.random.default_rng(0), agent.family.traits.next_actions)
+    b = batch(np.random.default_rng(0), agent.family.traits.needs_next_actions)
     compiled = jax.jit(agent.update).lower(state, b).compile()
     cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
@@ -89,7 +89,7 @@ def time_fused(preset: str, steps: int, k: int, rounds: int = 3) -> tuple[float,
     ``rounds`` rounds taken in turn."""
     cfg = make_config(preset, env="puzzle-3x3-play-singletask-task1-v0")
     agent = LAC(cfg, OBS, ACT, -1800.0, 0.0)
-    b = batch(np.random.default_rng(0), agent.family.traits.next_actions)
+    b = batch(np.random.default_rng(0), agent.family.traits.needs_next_actions)
     stacked = {key: np.stack([v] * k) for key, v in b.items()}
     one, fused = agent.jit_update(), agent.jit_fused_update()
     s1, sk = agent.init(0), agent.init(0)
@@ -118,7 +118,7 @@ def time_seeds(preset: str, steps: int, n: int, rounds: int = 3) -> tuple[float,
     cfg = make_config(preset, env="puzzle-3x3-play-singletask-task1-v0")
     agent = LAC(cfg, OBS, ACT, -1800.0, 0.0)
     rng = np.random.default_rng(0)
-    b = batch(rng, agent.family.traits.next_actions)
+    b = batch(rng, agent.family.traits.needs_next_actions)
     stacked_b = {key: np.stack([v] * n) for key, v in b.items()}
     one = agent.jit_update()
     many = jax.jit(jax.vmap(agent.update), donate_argnums=(0,))

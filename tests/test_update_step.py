@@ -64,7 +64,7 @@ def test_one_update_moves_what_the_familys_traits_say_and_its_targets_by_polyak(
     traits, tau = agent.family.traits, agent.cfg.tau
     s0 = agent.init(0)
     update = jax.jit(agent.update)
-    s1, info = update(s0, synthetic_batch(0, traits.next_actions))
+    s1, info = update(s0, synthetic_batch(0, traits.needs_next_actions))
     assert int(s1.step) == 1 and int(s1.first_bad_step) == -1
     assert np.isfinite(float(info["critic_loss"])) and np.isfinite(float(info["actor_loss"]))
     assert moved(s0.critic_params, s1.critic_params) and moved(s0.rng, s1.rng)
@@ -83,7 +83,7 @@ def test_one_update_moves_what_the_familys_traits_say_and_its_targets_by_polyak(
                 np.testing.assert_allclose(new, expect, rtol=1e-6, atol=1e-7)
     else:  # a delayed actor: off its turn neither it nor the targets move, on its turn all do
         assert not moved(s0.actor_params, s1.actor_params) and not moved(s0.critic_target, s1.critic_target)
-        s2, _ = update(s1, synthetic_batch(1, traits.next_actions))
+        s2, _ = update(s1, synthetic_batch(1, traits.needs_next_actions))
         assert moved(s1.actor_params, s2.actor_params) and moved(s1.critic_target, s2.critic_target)
 
 
@@ -91,7 +91,7 @@ def test_one_update_moves_what_the_familys_traits_say_and_its_targets_by_polyak(
 def test_the_update_is_a_pure_function_of_state_and_batch(preset):
     """Same state and batch, same next state leaf for leaf; another batch, another state."""
     agent = agent_of(preset)
-    s0, nxt = agent.init(3), agent.family.traits.next_actions
+    s0, nxt = agent.init(3), agent.family.traits.needs_next_actions
     a, _ = jax.jit(agent.update)(s0, synthetic_batch(0, nxt))
     b, _ = jax.jit(agent.update)(s0, synthetic_batch(0, nxt))
     c, _ = jax.jit(agent.update)(s0, synthetic_batch(1, nxt))
@@ -104,7 +104,7 @@ def test_the_actor_sees_the_critic_its_traits_name(preset, monkeypatch):
     loss) or the just-updated one (Algorithm 1, line 8): the loss's Q equals that critic's at the loss's inputs."""
     agent = agent_of(preset)
     s0 = agent.init(0)
-    batch = synthetic_batch(0, agent.family.traits.next_actions)
+    batch = synthetic_batch(0, agent.family.traits.needs_next_actions)
     seen = {}
     real_q = LAC.q_value
 

@@ -157,7 +157,7 @@ def make_sampler(run: Run) -> NStepSampler:
         seed=cfg.seed,
         reward_scale=run.metadata["reward_scale"],
         action_clip=family.traits.data_action_clip,
-        next_actions=family.traits.next_actions,
+        next_actions=family.traits.needs_next_actions,
     )
 
 

@@ -21,7 +21,7 @@ class Traits:
     """How Algorithm 1 treats a family: every answer a family gives, in one record (the defaults are the
     deterministic actor's; docs/families.md's table of them is `traits_table`)."""
 
-    bootstrap: Literal["actor", "value"] = "actor"
+    bootstraps_from: Literal["actor", "value"] = "actor"
     """What the n-step target bootstraps from: Q_target(s', a') with a' from the actor, or IQL's V(s') (in-sample)."""
     actor_sees: Literal["updated critic", "critic before update"] = "updated critic"
     """The critic the actor's loss reads: the just-updated one (Algorithm 1, line 8), or the one before this step's
@@ -40,7 +40,7 @@ class Traits:
     """How much the inference can amplify a network's rounding error (scales the export's parity tolerance)."""
     data_action_clip: float | None = None
     """Dataset actions clipped to +-this (the FQL repository's 1 - 1e-5)."""
-    next_actions: bool = False
+    needs_next_actions: bool = False
     """Batches carry the dataset action at s_{t+n} (ReBRAC's critic penalty)."""
     actor_q_agg: str = "mean"
     """How the actor's loss aggregates an ensemble's Q (mean, min, or one member at random: CAC's)."""
@@ -50,7 +50,7 @@ class Traits:
     @property
     def in_sample(self) -> bool:
         """The target bootstraps from V(s') (an IQL value trained in-sample)."""
-        return self.bootstrap == "value"
+        return self.bootstraps_from == "value"
 
 
 class LossInputs(NamedTuple):

@@ -81,7 +81,7 @@ class IDQL(Generative):
 
     def make_traits(self) -> Traits:
         return Traits(
-            bootstrap="value",
+            bootstraps_from="value",
             actor_tau=IDQL_ACTOR_TAU,
             deployed="actor target",
             ranks_at_inference=True,

@@ -43,7 +43,7 @@ class ReBRAC(DPG):
             actor_sees="critic before update",
             actor_every=2,
             data_action_clip=FQL_ACTION_CLIP,
-            next_actions=True,
+            needs_next_actions=True,
             actor_q_agg=self.cfg.q_agg,
         )
 
