@@ -1,4 +1,4 @@
-"""The own-data defaults (lac.protocol.ENV_DEFAULTS["own"]), measured: gamma x alpha on logged Pendulum data.
+"""The own-data defaults (lac.hyperparams.ENV_DEFAULTS["own"]), measured: gamma x alpha on logged Pendulum data.
 
 Data: ``lac.data.examples.pendulum_trajectories`` (a scripted swing-up controller logged with heavy
 noise). Each cell trains the given preset on it and evaluates in Pendulum-v1; the table gives the

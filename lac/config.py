@@ -1,5 +1,5 @@
 """Training configuration: one flat dataclass and its presets; the per-environment defaults (Table 6 and the
-baselines' own values) are in lac.protocol."""
+baselines' own values) are in lac.hyperparams."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 from lac.core.errors import ConfigError
-from lac.protocol import (
+from lac.hyperparams import (
     FQL_MIN_AGG,
     LOCOMOTION_PREFIXES,
     default_alpha,
@@ -198,7 +198,7 @@ class Config:
                 that contradict each other; the message names the field.
         """
         from lac.data.names import parse
-        from lac.data.own import check_source
+        from lac.data.user_data import check_source
 
         self._check_types()
         if self.dataset is None:
@@ -418,7 +418,7 @@ def make_config(preset: str = "lac-s", **overrides: Any) -> Config:
 
     Returns:
         The resolved config: ``gamma``, ``alpha`` and the other per-environment values filled (Table 6 and the
-        baselines' own values, ``lac.protocol``), every field validated.
+        baselines' own values, ``lac.hyperparams``), every field validated.
 
     Raises:
         ConfigError: An unknown preset or field, or a value [`Config.validate`][lac.config.Config.validate]
@@ -436,7 +436,7 @@ def make_config(preset: str = "lac-s", **overrides: Any) -> Config:
     values.update({k: v for k, v in overrides.items() if v is not None or k in ("v_min", "v_max")})
     values["preset"] = preset
     if values.get("dataset") and not overrides.get("env"):
-        from lac.data.own import label
+        from lac.data.user_data import label
 
         values["env"] = label(values["dataset"])
     cfg = Config.from_dict(values)

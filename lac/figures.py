@@ -8,8 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
-from lac.bench import plot, run_latency
 from lac.core.errors import UserError
+from lac.latency_bench import plot, run_latency
 from lac.runtime.latency import Protocol, onnx_runner, summarize, time_calls
 
 

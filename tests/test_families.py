@@ -148,7 +148,7 @@ def test_the_harness_times_a_ten_step_family_and_its_one_step_sibling_as_trained
 
     import onnx
 
-    from lac.bench import run_latency
+    from lac.latency_bench import run_latency
     from lac.runtime.latency import Protocol
 
     paths = [_onnx(family_runs[f][0]) for f in ("fql", "fawac")]
@@ -279,7 +279,7 @@ def test_the_one_pass_artifact_is_plotted_with_its_own_evaluation_not_its_runs(f
     the success `lac eval --policy` measured of it; without that it has no score, and the plot says how to get one."""
     import shutil
 
-    from lac import bench
+    from lac import latency_bench as bench
     from lac.cli.main import main
     from lac.export.artifact import export_policy
 

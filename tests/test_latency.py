@@ -5,8 +5,8 @@ import sys
 import numpy as np
 import pytest
 
-from lac.bench import markdown_table, plot, run_latency
 from lac.export import reference_actors as ref
+from lac.latency_bench import markdown_table, plot, run_latency
 from lac.runtime.latency import Protocol, summarize, time_calls
 
 SMALL = dict(hidden=(64, 64), critic_hidden=(64, 64))
@@ -164,7 +164,7 @@ def test_plot_from_run_directories_skips_unexported_runs_and_rereads_scores(expo
     the command that fixes it; a latency JSON's scores are re-read from the runs, stale ones warned about."""
     import shutil
 
-    from lac import bench
+    from lac import latency_bench as bench
     from lac.cli.main import main
 
     run = tmp_path / "run"

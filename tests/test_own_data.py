@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from lac.data import own
+from lac.data import user_data
 from lac.data.dataset import NStepSampler
 from lac.data.examples import behaviour
 from lac.data.trajectories import TrajectoryDataError
@@ -78,8 +78,8 @@ def minari_as_npz(minari_root, tmp_path_factory):
 
 
 def test_minari_and_npz_routes_give_the_same_dataset_and_sampler_output(minari_root, minari_as_npz):
-    env_a, a, info_a = own.load_own(f"minari:{DATASET_ID}", None, make_env=False)
-    _, b, info_b = own.load_own(str(minari_as_npz), "Pendulum-v1")
+    env_a, a, info_a = user_data.load_own(f"minari:{DATASET_ID}", None, make_env=False)
+    _, b, info_b = user_data.load_own(str(minari_as_npz), "Pendulum-v1")
     assert env_a is None and info_a["env_id"] == "Pendulum-v1" and info_b["env_id"] == "Pendulum-v1"
     assert info_a["action_space"] == info_b["action_space"] and info_a["action_space"]["high"] == [2.0]
     assert a.size == b.size == 800 and a.stats()["episodes"] == 4

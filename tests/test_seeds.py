@@ -9,7 +9,7 @@ import pytest
 
 from lac.config import make_config
 from lac.core.errors import UserError
-from lac.run.seeds import parse_seeds, train_seeds
+from lac.run.multiseed import parse_seeds, train_seeds
 from lac.run.train import restore, train
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"

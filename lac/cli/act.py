@@ -75,7 +75,7 @@ def run_eval(args) -> int:
         )
         res.update(policy=str(policy.source), env=env_id, training_step=policy.metadata.get("training_step"))
     else:
-        from lac.data.own import to_env_action
+        from lac.data.user_data import to_env_action
         from lac.run.train import restore
 
         run, state, step, path = restore(args.run_dir, args.checkpoint, inference=_inference(args))

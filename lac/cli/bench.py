@@ -60,7 +60,7 @@ def add(sub) -> None:
 
 
 def run(args) -> int:
-    from lac import bench
+    from lac import latency_bench as bench
     from lac.core.atomic import atomic_write_text
 
     if args.bench_cmd == "plot":

@@ -130,8 +130,8 @@ def _act(onnx_path: Path, seed: int) -> None:
 
 def _latency(onnx_path: Path, out: Path, iters: int) -> tuple[dict, list[str]]:
     """Step 5: the artifact against a 10-step flow and a 10-step diffusion actor at batch 1; the files written."""
-    from lac.bench import markdown_table, run_latency
     from lac.core.atomic import atomic_write_text
+    from lac.latency_bench import markdown_table, run_latency
     from lac.runtime.latency import Protocol
 
     doc = run_latency(
@@ -329,7 +329,7 @@ def _zoo_table(
 
 def _zoo_figures(rows: list[dict], envs: list[str], out: Path) -> list[Path]:
     """Figure 1 per task: success against latency, every point measured above."""
-    from lac.bench import method_name, plot
+    from lac.latency_bench import method_name, plot
 
     figures = []
     for i, env in enumerate(envs):

@@ -158,7 +158,7 @@ def run(args) -> int:
 
 def _run_train_seeds(args) -> int:
     from lac.core.errors import UserError
-    from lac.run.seeds import parse_seeds, seed_run_dirs, train_seeds
+    from lac.run.multiseed import parse_seeds, seed_run_dirs, train_seeds
 
     seeds = parse_seeds(args.seeds)
     if args.checkpoint or args.seed is not None:

@@ -54,7 +54,7 @@ def _actor_fn(run, state, act_space: dict) -> Callable:
     """
     import jax.numpy as jnp
 
-    from lac.data.own import to_env_action
+    from lac.data.user_data import to_env_action
 
     policy = run.agent.policy(jax.device_get(state))
     lo, hi = act_space["low"], act_space["high"]
@@ -68,7 +68,7 @@ def _scored_fn(run, state, act_space: dict) -> Callable:
     the deployed graph before its selection (what ``selection_parity`` explains flips with)."""
     import jax.numpy as jnp
 
-    from lac.data.own import to_env_action
+    from lac.data.user_data import to_env_action
 
     scored = run.agent.scored_policy(jax.device_get(state))
 

@@ -18,7 +18,7 @@ from lac.core.atomic import atomic_write_text
 from lac.core.evaluate import evaluate
 from lac.core.procs import source_commit
 from lac.data.dataset import NStepSampler
-from lac.data.own import to_env_action
+from lac.data.user_data import to_env_action
 from lac.run import checkpoint, online
 from lac.run.build import Run
 from lac.run.errors import DivergenceError, OnlineError, RunDirError

@@ -16,8 +16,8 @@ from lac.core.evaluate import make_env
 from lac.data.dataset import NStepSampler, OfflineDataset
 from lac.data.loading import dataset_record, load_singletask
 from lac.data.names import parse
-from lac.data.own import load_own, own_env
 from lac.data.trajectories import box_dict
+from lac.data.user_data import load_own, own_env
 from lac.run import checkpoint
 from lac.run.errors import RunDirError
 

@@ -23,7 +23,7 @@ import numpy as np
 
 from lac.core.atomic import atomic_savez
 from lac.data.dataset import NStepSampler
-from lac.data.own import to_env_action
+from lac.data.user_data import to_env_action
 from lac.run.checkpoint import CheckpointError, list_checkpoints, step_of
 from lac.run.errors import OnlineError
 

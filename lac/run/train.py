@@ -78,7 +78,7 @@ def train(
 @dataclasses.dataclass
 class Lanes:
     """The runs one loop trains: one run's state, or the states of K seeds of one configuration stacked on a
-    leading axis and stepped by one vmapped update (lac.run.seeds). ``update`` takes one batch (of each seed),
+    leading axis and stepped by one vmapped update (lac.run.multiseed). ``update`` takes one batch (of each seed),
     ``fused`` a chunk of them (``lax.scan``)."""
 
     books: list[Bookkeeping]

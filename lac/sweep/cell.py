@@ -230,7 +230,7 @@ def run_cells(sweep_dir: str | os.PathLike[str], names: list[str], cpus: list[in
     --seeds-together``): all new, or all resumed at one step. A group that cannot go together (a finished,
     conflicting or missing cell among them, runs at different steps, fused updates) runs its cells one by one."""
     from lac.config import RESUME_SETTINGS, Config
-    from lac.run.seeds import train_seeds
+    from lac.run.multiseed import train_seeds
 
     settle(cpus)
     sweep_dir = Path(sweep_dir)
