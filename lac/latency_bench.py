@@ -214,26 +214,7 @@ def run_latency(
     artifacts = [_artifact_entry(Path(p)) for p in policies]
     if obs_dim is None:
         obs_dim = artifacts[0]["obs_dim"] if artifacts else 55  # puzzle-3x3's observation size
-    if baselines in ("all", ""):
-        names = list(ref.BASELINES)
-    elif baselines == "none":
-        names = []
-    else:
-        names = [n.strip() for n in baselines.split(",") if n.strip()]
-        unknown = [n for n in names if n not in ref.BASELINES]
-        if unknown:
-            raise UserError(f"unknown baselines {unknown}; choose from {', '.join(ref.BASELINES)}")
-    specs = [
-        ref.with_fields(
-            ref.BASELINES[n], candidates=candidates if ref.BASELINES[n].candidates > 1 else None, hidden=hidden
-        )
-        for n in names
-    ]
-    have = {a["method"] for a in artifacts}
-    trained = {FAMILY_METHOD[a["family"]] for a in artifacts if a.get("family", "deterministic") != "deterministic"}
-    specs = [s for s in specs if s.name not in trained]  # untrained graphs only for methods not trained
-    specs += [s for k, s in ref.LAC_REFERENCES.items() if k not in have]  # LAC-S is the reference point
-
+    specs = _reference_specs(baselines, artifacts, candidates, hidden, ref)
     rng = np.random.default_rng(0)
     jobs = []
     for spec in specs:
@@ -287,6 +268,30 @@ def run_latency(
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "results": results,
     }
+
+
+def _reference_specs(baselines: str, artifacts: list[dict], candidates: int | None, hidden, ref) -> list:
+    """The untrained reference graphs to time: the baselines asked for (``all``, ``none`` or names), less the
+    methods a trained artifact stands for, plus LAC-S (the reference point) unless an artifact is it."""
+    if baselines in ("all", ""):
+        names = list(ref.BASELINES)
+    elif baselines == "none":
+        names = []
+    else:
+        names = [n.strip() for n in baselines.split(",") if n.strip()]
+        unknown = [n for n in names if n not in ref.BASELINES]
+        if unknown:
+            raise UserError(f"unknown baselines {unknown}; choose from {', '.join(ref.BASELINES)}")
+    specs = [
+        ref.with_fields(
+            ref.BASELINES[n], candidates=candidates if ref.BASELINES[n].candidates > 1 else None, hidden=hidden
+        )
+        for n in names
+    ]
+    have = {a["method"] for a in artifacts}
+    trained = {FAMILY_METHOD[a["family"]] for a in artifacts if a.get("family", "deterministic") != "deterministic"}
+    specs = [s for s in specs if s.name not in trained]  # untrained graphs only for methods not trained
+    return specs + [s for k, s in ref.LAC_REFERENCES.items() if k not in have]  # LAC-S is the reference point
 
 
 def _make_call(entry, fn, inputs, backend, protocol: Protocol, ref):

@@ -71,3 +71,18 @@ def test_the_repository_ships_a_license_a_citation_a_changelog_and_type_informat
     changelog = (root / "CHANGELOG.md").read_text()
     assert "## [Unreleased]" in changelog and "## [0.1.0]" in changelog and "Keep a Changelog" in changelog
     assert (root / "lac" / "py.typed").exists()  # PEP 561: it covers lac.runtime and lac.export
+
+
+def test_no_function_in_the_package_is_over_80_lines():
+    """A function a maintainer reads in one screen: none in lac/ runs past 80 lines (docstring included)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    long = [
+        f"{py.relative_to(root)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+        for py in sorted(root.glob("lac/**/*.py"))
+        for n in ast.walk(ast.parse(py.read_text()))
+        if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80
+    ]
+    assert not long, long

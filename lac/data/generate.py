@@ -291,30 +291,7 @@ def _generate_locked(
 
     t0 = time.time()
     if todo:
-        bar = None
-        if progress:
-            from tqdm import tqdm
-
-            bar = tqdm(total=total, initial=total - len(todo), desc=f"generate {train_path.stem}", unit="ep")
-        # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX
-        # (multithreaded) has been imported, spawn is the safe choice.
-        ctx = mp.get_context("spawn" if "jax" in sys.modules else "fork")
-        with ProcessPoolExecutor(
-            max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
-        ) as pool:
-            futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
-            try:
-                for fut in as_completed(futures):
-                    fut.result()
-                    if bar is not None:
-                        bar.update(1)
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
-            finally:
-                if bar is not None:
-                    bar.close()
+        _run_workers(name, recipe, seed, workers, shard_dir, todo, total, progress, train_path.stem)
     gen_seconds = time.time() - t0
 
     def assemble(episode_ids: range) -> dict[str, np.ndarray]:
@@ -358,6 +335,37 @@ def _generate_locked(
     atomic_write_text(provenance_path(train_path), json.dumps(prov, indent=2) + "\n")
     shutil.rmtree(shard_dir, ignore_errors=True)
     return train_path, val_path
+
+
+def _run_workers(
+    name: DatasetName, recipe: Recipe, seed: int, workers: int, shard_dir: Path, todo: list[int], total: int,
+    progress: bool, label: str,
+) -> None:  # fmt: skip
+    """The episodes ``todo``, each a shard written by one of ``workers`` processes, with a bar over all ``total``."""
+    bar = None
+    if progress:
+        from tqdm import tqdm  # (the train extra's)
+
+        bar = tqdm(total=total, initial=total - len(todo), desc=f"generate {label}", unit="ep")
+    # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX
+    # (multithreaded) has been imported, spawn is the safe choice.
+    ctx = mp.get_context("spawn" if "jax" in sys.modules else "fork")
+    with ProcessPoolExecutor(
+        max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
+    ) as pool:
+        futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
+        try:
+            for fut in as_completed(futures):
+                fut.result()
+                if bar is not None:
+                    bar.update(1)
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
+        finally:
+            if bar is not None:
+                bar.close()
 
 
 def _dist_version(dist: str) -> str | None:

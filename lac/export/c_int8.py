@@ -327,6 +327,38 @@ def _ops_text(ops) -> str:
     return ", ".join(op.kind for op in ops) or "none"
 
 
+def _layer_c(k: int, layer: Layer, pad: int, cur: str, nxt: str, arrays: list[str]) -> str:
+    """Layer ``k``'s C: int8 dot products from the codes ``cur``, then requantised into the codes ``nxt`` (padded to
+    ``pad``, the next layer's) through its activation table, or, for the last layer, dequantised to float ``f0``."""
+    arrays.append(array_c("int8_t", f"W{k}", layer.weight, per_line=16))
+    arrays.append(array_c("int32_t", f"B{k}", layer.bias))
+    head = (
+        f"    /* {layer.name}: int8 [{layer.n_in} -> {layer.n_out}], codes padded to {layer.n_pad}; "
+        f"int32 dot products, "
+    )
+    if layer.dequant is None:
+        assert layer.mult is not None and layer.table is not None
+        arrays.append(array_c("int32_t", f"M{k}", layer.mult))
+        arrays.append(array_c("uint8_t", f"T{k}", layer.table, per_line=16))
+        return f"""\
+{head}requantised ((x M{k} >> {layer.shift}) + {layer.zero}), then table T{k} ({_ops_text(layer.between)}) */
+    lac_dots({cur}, W{k}, {layer.n_pad}, {layer.n_out}, acc);
+    for (j = 0; j < {layer.n_out}; ++j) {{
+        int64_t z = (int64_t)(acc[j] + B{k}[j]) * M{k}[j] + ((int64_t)1 << {layer.shift - 1});
+        z = (z >> {layer.shift}) + {layer.zero};
+        z = z > 127 ? 127 : z;
+        {nxt}[j] = T{k}[(z < -128 ? -128 : z) + 128];
+    }}
+    for (j = {layer.n_out}; j < {pad}; ++j) {nxt}[j] = 0;
+"""
+    arrays.append(array_c("float", f"D{k}", layer.dequant))
+    return f"""\
+{head}dequantised per channel to float */
+    lac_dots({cur}, W{k}, {layer.n_pad}, {layer.n_out}, acc);
+    for (j = 0; j < {layer.n_out}; ++j) f0[j] = (float)(acc[j] + B{k}[j]) * D{k}[j];
+"""
+
+
 def program(graph: dict, calibration: np.ndarray | None) -> dict:
     """The int8 actor's C body, arrays and buffers (the interface of `lac.export.c_actor.generate`)."""
     if calibration is None:
@@ -362,36 +394,10 @@ def program(graph: dict, calibration: np.ndarray | None) -> dict:
     for k, layer in enumerate(p.layers):
         params += layer.n_in * layer.n_out + layer.n_out
         macs += layer.n_in * layer.n_out
-        arrays.append(array_c("int8_t", f"W{k}", layer.weight, per_line=16))
-        arrays.append(array_c("int32_t", f"B{k}", layer.bias))
-        head = (
-            f"    /* {layer.name}: int8 [{layer.n_in} -> {layer.n_out}], codes padded to {layer.n_pad}; "
-            f"int32 dot products, "
-        )
-        if layer.dequant is None:
-            assert layer.mult is not None and layer.table is not None
-            arrays.append(array_c("int32_t", f"M{k}", layer.mult))
-            arrays.append(array_c("uint8_t", f"T{k}", layer.table, per_line=16))
-            pad = p.layers[k + 1].n_pad
-            body.append(f"""\
-{head}requantised ((x M{k} >> {layer.shift}) + {layer.zero}), then table T{k} ({_ops_text(layer.between)}) */
-    lac_dots({cur}, W{k}, {layer.n_pad}, {layer.n_out}, acc);
-    for (j = 0; j < {layer.n_out}; ++j) {{
-        int64_t z = (int64_t)(acc[j] + B{k}[j]) * M{k}[j] + ((int64_t)1 << {layer.shift - 1});
-        z = (z >> {layer.shift}) + {layer.zero};
-        z = z > 127 ? 127 : z;
-        {nxt}[j] = T{k}[(z < -128 ? -128 : z) + 128];
-    }}
-    for (j = {layer.n_out}; j < {pad}; ++j) {nxt}[j] = 0;
-""")
+        requantised = layer.dequant is None
+        body.append(_layer_c(k, layer, p.layers[k + 1].n_pad if requantised else 0, cur, nxt, arrays))
+        if requantised:
             cur, nxt = nxt, cur
-        else:
-            arrays.append(array_c("float", f"D{k}", layer.dequant))
-            body.append(f"""\
-{head}dequantised per channel to float */
-    lac_dots({cur}, W{k}, {layer.n_pad}, {layer.n_out}, acc);
-    for (j = 0; j < {layer.n_out}; ++j) f0[j] = (float)(acc[j] + B{k}[j]) * D{k}[j];
-""")
     src = "f0"
     for k, op in enumerate(p.suffix):
         dst = f"f{(k + 1) % 2}"

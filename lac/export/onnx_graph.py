@@ -100,6 +100,34 @@ def _row_const(c: np.ndarray, n: int, what: str) -> np.ndarray:
     raise CExportError(f"{what}: a constant of shape {list(c.shape)} does not broadcast over rows of {n}")
 
 
+def _dense(n, consts: dict, width: dict, n_in: int) -> _Op:
+    """A Gemm or MatMul node as a dense row operation: its weight (transposed and scaled as the node says) and
+    bias, baked in."""
+    t, ins, out = n.op_type, list(n.input), n.output[0]
+    x = ins[0]
+    if ins[1] not in consts:
+        raise CExportError(f"{t} node {n.name or out!r}: its weight {ins[1]!r} is not a constant")
+    w = np.asarray(consts[ins[1]], np.float32)
+    if t == "Gemm":
+        if _attr(n, "transA", 0):
+            raise CExportError(f"Gemm node {n.name or out!r} with transA=1 is not supported")
+        if _attr(n, "transB", 0):
+            w = w.T
+        alpha, beta = float(_attr(n, "alpha", 1.0)), float(_attr(n, "beta", 1.0))
+        w = w * np.float32(alpha) if alpha != 1.0 else w
+        b = np.asarray(consts[ins[2]], np.float32) * np.float32(beta) if len(ins) > 2 and ins[2] else None
+    else:
+        b = None
+    if w.ndim != 2 or w.shape[0] != n_in:
+        raise CExportError(f"{t} node {n.name or out!r}: weight {list(w.shape)} does not take rows of {n_in}")
+    n_out = w.shape[1]
+    bias = np.zeros(n_out, np.float32) if b is None else _row_const(b, n_out, f"{t} bias").reshape(-1)
+    if bias.shape != (n_out,):
+        bias = np.full(n_out, bias, np.float32)
+    width[out] = n_out
+    return _Op("dense", out, [x], weight=w, bias=bias)
+
+
 def _convert_node(n, consts: dict, width: dict) -> _Op:
     t, ins, out = n.op_type, list(n.input), n.output[0]
     if t not in SUPPORTED_OPS:
@@ -123,29 +151,7 @@ def _convert_node(n, consts: dict, width: dict) -> _Op:
                 f"bakes weights, biases and bounds into the code)"
             )
     if t in ("Gemm", "MatMul"):
-        x = ins[0]
-        n_in = row(x)
-        if ins[1] not in consts:
-            raise CExportError(f"{t} node {n.name or out!r}: its weight {ins[1]!r} is not a constant")
-        w = np.asarray(consts[ins[1]], np.float32)
-        if t == "Gemm":
-            if _attr(n, "transA", 0):
-                raise CExportError(f"Gemm node {n.name or out!r} with transA=1 is not supported")
-            if _attr(n, "transB", 0):
-                w = w.T
-            alpha, beta = float(_attr(n, "alpha", 1.0)), float(_attr(n, "beta", 1.0))
-            w = w * np.float32(alpha) if alpha != 1.0 else w
-            b = np.asarray(consts[ins[2]], np.float32) * np.float32(beta) if len(ins) > 2 and ins[2] else None
-        else:
-            b = None
-        if w.ndim != 2 or w.shape[0] != n_in:
-            raise CExportError(f"{t} node {n.name or out!r}: weight {list(w.shape)} does not take rows of {n_in}")
-        n_out = w.shape[1]
-        bias = np.zeros(n_out, np.float32) if b is None else _row_const(b, n_out, f"{t} bias").reshape(-1)
-        if bias.shape != (n_out,):
-            bias = np.full(n_out, bias, np.float32)
-        width[out] = n_out
-        return _Op("dense", out, [x], weight=w, bias=bias)
+        return _dense(n, consts, width, row(ins[0]))
     if t == "Gelu":
         if _attr(n, "approximate", "none") != "tanh":
             raise CExportError(

@@ -104,20 +104,7 @@ def build(
         )
     flags = list(BASE_FLAGS) + (native_flags(cc) if native else [])
     cid = compiler_id(cc)
-    key = hashlib.sha256(
-        source
-        + b"\0"
-        + header
-        + b"\0"
-        + cid.encode()
-        + b"\0"
-        + " ".join(flags).encode()
-        + b"\0"
-        + os.uname().machine.encode()
-        + b"\0"
-        + cpu_fingerprint().encode()
-        + (b"\0unverified" if not verify else b"")
-    ).hexdigest()[:32]
+    key = _cache_key(source, header, cid, flags, verify)
     target = Path(out) if out is not None else cache_dir() / f"{key}.so"
     with _LOCK:
         if out is None and target.exists() and sidecar_path(target).exists():
@@ -156,6 +143,13 @@ def build(
             os.replace(tmp, target)
             os.replace(side, sidecar_path(target))
     return target
+
+
+def _cache_key(source: bytes, header: bytes, cid: str, flags: list[str], verify: bool) -> str:
+    """A build's cache name: the source and header, the compiler, its flags, the machine and the CPU."""
+    parts = [source, header, cid.encode(), " ".join(flags).encode(), os.uname().machine.encode()]
+    key = b"\0".join(parts) + b"\0" + cpu_fingerprint().encode() + (b"\0unverified" if not verify else b"")
+    return hashlib.sha256(key).hexdigest()[:32]
 
 
 def _check_library(path: Path) -> dict[str, Any]:

@@ -348,6 +348,24 @@ def load(
 
         path = zoo_resolve(str(path))
     path = _resolve(Path(path))
+    backend = _backend_for(path, backend, providers)
+    try:
+        if backend == "onnxruntime":
+            engine: Engine = OnnxBackend.from_path(path, threads, verify=verify, providers=providers)
+        else:
+            engine = ENGINES[backend].from_path(path, threads, verify=verify)
+    except BackendError as e:
+        raise LoadError(str(e)) from None
+    meta = _check_metadata(engine.metadata, str(path))
+    integrity = _check_integrity(engine, meta, str(path), verify)
+    policy = Policy(engine, meta, allow_nonfinite=allow_nonfinite, source=str(path), seed=seed)
+    policy.integrity = integrity
+    _probe(engine, policy, path)
+    return policy
+
+
+def _backend_for(path: Path, backend: str, providers: Sequence[str] | None) -> str:
+    """The engine that serves ``path``: the one its file type names (``auto``), or the one asked for if it can."""
     if backend not in ENGINES and backend != "auto":
         raise ValueError(f"unknown backend {backend!r}; choose auto, {', '.join(ENGINES)}")
     wants = SUFFIX.get(path.suffix, "onnxruntime")
@@ -361,18 +379,11 @@ def load(
         raise LoadError(f"backend native needs a C actor (.c, or a built .so with its .json), got {path}")
     if providers is not None and backend != "onnxruntime":
         raise LoadError(f"providers are ONNX Runtime's: {path} loads on the {backend} backend")
-    try:
-        if backend == "onnxruntime":
-            engine: Engine = OnnxBackend.from_path(path, threads, verify=verify, providers=providers)
-        else:
-            engine = ENGINES[backend].from_path(path, threads, verify=verify)
-    except BackendError as e:
-        raise LoadError(str(e)) from None
-    meta = _check_metadata(engine.metadata, str(path))
-    integrity = _check_integrity(engine, meta, str(path), verify)
-    policy = Policy(engine, meta, allow_nonfinite=allow_nonfinite, source=str(path), seed=seed)
-    policy.integrity = integrity
-    # The graph must take and give what the description says.
+    return backend
+
+
+def _probe(engine: Engine, policy: Policy, path: Path) -> None:
+    """The graph must take and give what the description says: one zero observation through it."""
     probe = np.zeros((1, *policy.observation_space.shape), np.float32)
     try:
         out = (
@@ -390,4 +401,3 @@ def load(
             f"{path}: the model returns {out.dtype} actions of shape {out.shape[1:]}, its "
             f"description says float32 {policy.action_space.shape}"
         )
-    return policy

@@ -212,62 +212,16 @@ def run_sweep(
         raise UserError("--seeds-together runs on the local engine (a Ray task trains one run)")
     sweep_dir = Path(sweep_dir)
     cells, spec = prepare(spec_path, sweep_dir)
-    if only:
-        unknown = sorted(set(only) - {c.name for c in cells})
-        if unknown:
-            raise SweepSpecError(
-                f"--only names cells the spec does not have: {', '.join(unknown)}; "
-                f"its cells are {', '.join(c.name for c in cells)}"
-            )
-        cells = [c for c in cells if c.name in only]
-    retries = spec.get("retries", 1)
-    status = _read_status(sweep_dir)
-    state = {}
-    ident = sweep_id(sweep_dir)
-    for c in cells:  # a run of another configuration is not this cell's: its process reports the conflict
-        run_dir = sweep_dir / "runs" / c.name
-        at_end = run_state(run_dir, planned_steps(c.config)) == "done"
-        finished = at_end and not cell_conflicts(run_dir, c.config, ident)
-        state[c.name] = "done" if finished else "queued"
+    cells = _only(cells, only)
+    state = _initial_state(cells, sweep_dir)
     skipped = [n for n, s in state.items() if s == "done"]
     log(
         f"sweep {sweep_dir}: {len(cells)} runs, {len(skipped)} already finished, "
         f"{len(cells) - len(skipped)} to run on the {engine} engine"
     )
     view = _View(cells, sweep_dir, progress)
-    attempts = {c.name: 0 for c in cells}
-    failed: dict[str, str] = {}
-
-    def finish(name: str, rc: int) -> bool:
-        """Record an attempt's end; True if the cell should be queued again."""
-        run_dir = sweep_dir / "runs" / name
-        steps = next(planned_steps(c.config) for c in cells if c.name == name)
-        entry = status.setdefault(name, {"attempts": 0})
-        entry["attempts"] = entry.get("attempts", 0) + 1
-        if rc == 0 and run_state(run_dir, steps) == "done":
-            state[name] = "done"
-            entry.update(state="done", error=None)
-            summary = json.loads((run_dir / "summary.json").read_text())
-            score = summary.get("score")
-            view.write(f"done   {name}" + ("" if score is None else f" (score {100 * score:.1f}%)"), log)
-            failed.pop(name, None)
-            again = False
-        else:
-            error = (
-                "busy: trained by another process"
-                if rc == BUSY_EXIT
-                else _last_error(sweep_dir / "logs" / f"{name}.log")
-            )
-            failed[name] = error
-            entry.update(state="failed", error=error, exit_code=rc)
-            again = rc not in (BUSY_EXIT, CONFLICT_EXIT) and attempts[name] <= retries
-            state[name] = "queued" if again else "failed"
-            view.write(
-                f"failed {name} (attempt {attempts[name]}, exit {rc}): {error}" + ("; retrying" if again else ""), log
-            )
-        atomic_write_text(sweep_dir / "status.json", json.dumps(status, indent=2) + "\n")
-        return again
-
+    tally = _Tally(sweep_dir, cells, state, spec.get("retries", 1), view, log)
+    attempts, finish, failed = tally.attempts, tally.finish, tally.failed
     try:
         if engine == "local":
             _generate_data(cells, state, view, log)
@@ -284,6 +238,70 @@ def run_sweep(
     for n, err in failures.items():
         log(f"  {n}: {err} (log: {sweep_dir / 'logs' / (n + '.log')})")
     return result
+
+
+def _only(cells: list, only: list[str] | None) -> list:
+    """The cells ``--only`` names, in the spec's order (all of them without it); an unknown name is refused."""
+    if not only:
+        return cells
+    unknown = sorted(set(only) - {c.name for c in cells})
+    if unknown:
+        raise SweepSpecError(
+            f"--only names cells the spec does not have: {', '.join(unknown)}; "
+            f"its cells are {', '.join(c.name for c in cells)}"
+        )
+    return [c for c in cells if c.name in only]
+
+
+def _initial_state(cells: list, sweep_dir: Path) -> dict[str, str]:
+    """``done`` for each cell whose run is finished as this sweep's configuration, else ``queued`` (a run of another
+    configuration is not this cell's: its process reports the conflict)."""
+    ident, state = sweep_id(sweep_dir), {}
+    for c in cells:
+        run_dir = sweep_dir / "runs" / c.name
+        at_end = run_state(run_dir, planned_steps(c.config)) == "done"
+        state[c.name] = "done" if at_end and not cell_conflicts(run_dir, c.config, ident) else "queued"
+    return state
+
+
+class _Tally:
+    """Each cell's attempts and how they ended, written to the sweep's status.json after every one."""
+
+    def __init__(self, sweep_dir: Path, cells: list, state: dict[str, str], retries: int, view, log: Log) -> None:
+        self.sweep_dir, self.state, self.retries, self.view, self.log = sweep_dir, state, retries, view, log
+        self.steps = {c.name: planned_steps(c.config) for c in cells}
+        self.status = _read_status(sweep_dir)
+        self.attempts = {c.name: 0 for c in cells}
+        self.failed: dict[str, str] = {}
+
+    def finish(self, name: str, rc: int) -> bool:
+        """Record an attempt's end; True if the cell should be queued again."""
+        run_dir = self.sweep_dir / "runs" / name
+        entry = self.status.setdefault(name, {"attempts": 0})
+        entry["attempts"] = entry.get("attempts", 0) + 1
+        if rc == 0 and run_state(run_dir, self.steps[name]) == "done":
+            self.state[name] = "done"
+            entry.update(state="done", error=None)
+            score = json.loads((run_dir / "summary.json").read_text()).get("score")
+            self.view.write(f"done   {name}" + ("" if score is None else f" (score {100 * score:.1f}%)"), self.log)
+            self.failed.pop(name, None)
+            again = False
+        else:
+            error = (
+                "busy: trained by another process"
+                if rc == BUSY_EXIT
+                else _last_error(self.sweep_dir / "logs" / f"{name}.log")
+            )
+            self.failed[name] = error
+            entry.update(state="failed", error=error, exit_code=rc)
+            again = rc not in (BUSY_EXIT, CONFLICT_EXIT) and self.attempts[name] <= self.retries
+            self.state[name] = "queued" if again else "failed"
+            self.view.write(
+                f"failed {name} (attempt {self.attempts[name]}, exit {rc}): {error}" + ("; retrying" if again else ""),
+                self.log,
+            )
+        atomic_write_text(self.sweep_dir / "status.json", json.dumps(self.status, indent=2) + "\n")
+        return again
 
 
 def _cores() -> list[int]:
