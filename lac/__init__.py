@@ -18,7 +18,7 @@ if TYPE_CHECKING:
 def _version() -> str:
     """The installed distribution's version (pyproject.toml is its one source); a source tree that was never
     installed says so."""
-    from importlib.metadata import PackageNotFoundError, version
+    from importlib.metadata import PackageNotFoundError, version  # (import lac stays cheap and JAX-free)
 
     try:
         return version("lac-rl")
@@ -45,18 +45,18 @@ def load(path: str | os.PathLike[str], backend: str = "auto", threads: int = 1, 
     Raises:
         LoadError: The artifact cannot be served, or is not what it says it is.
     """
-    from lac.runtime.policy import load as _load
+    from lac.runtime.policy import load as _load  # (import lac stays cheap and JAX-free)
 
     return _load(path, backend=backend, threads=threads, **kwargs)
 
 
 def __getattr__(name: str) -> Any:
     if name in ("LoadError", "Policy"):  # the runtime's, imported on first use
-        import lac.runtime.policy
+        import lac.runtime.policy  # (import lac stays cheap and JAX-free)
 
         return getattr(lac.runtime.policy, name)
     if name in ("Config", "make_config"):  # the training configuration (lac.config), imported on first use
-        import lac.config
+        import lac.config  # (import lac stays cheap and JAX-free)
 
         return getattr(lac.config, name)
     raise AttributeError(f"module 'lac' has no attribute {name!r}")

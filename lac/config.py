@@ -3,12 +3,18 @@ baselines' own values) are in lac.hyperparams."""
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
+import itertools
 import json
+import typing
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 from lac.core.errors import ConfigError
+from lac.data.names import parse
+from lac.data.user_data import check_source, label
 from lac.hyperparams import (
     FQL_MIN_AGG,
     LOCOMOTION_PREFIXES,
@@ -197,9 +203,6 @@ class Config:
             ConfigError: A value of the wrong type or out of range, an unknown environment or dataset, or fields
                 that contradict each other; the message names the field.
         """
-        from lac.data.names import parse
-        from lac.data.user_data import check_source
-
         self._check_types()
         if self.dataset is None:
             parse(self.env)
@@ -381,8 +384,6 @@ PRESETS: dict[str, dict] = {
 
 def choices(name: str) -> tuple[str, ...]:
     """The values a choice field of Config may take (its ``Literal``), () for any other field."""
-    import typing
-
     hint = typing.get_type_hints(Config)[name]
     return typing.get_args(hint) if typing.get_origin(hint) is typing.Literal else ()
 
@@ -392,10 +393,6 @@ FAMILIES = choices("family")
 
 def field_help() -> dict[str, str]:
     """Each Config field's help text: the docstring below it in this module's source, on one line."""
-    import ast
-    import inspect
-    import itertools
-
     try:
         body = ast.parse(inspect.getsource(Config)).body[0].body  # type: ignore[attr-defined]
     except (OSError, TypeError):  # an install without sources (bytecode only): no help text, nothing fails
@@ -436,8 +433,6 @@ def make_config(preset: str = "lac-s", **overrides: Any) -> Config:
     values.update({k: v for k, v in overrides.items() if v is not None or k in ("v_min", "v_max")})
     values["preset"] = preset
     if values.get("dataset") and not overrides.get("env"):
-        from lac.data.user_data import label
-
         values["env"] = label(values["dataset"])
     cfg = Config.from_dict(values)
     return resolve(cfg)

@@ -8,9 +8,14 @@ from pathlib import Path
 
 import numpy as np
 
+from lac.core.atomic import atomic_write_text
 from lac.core.errors import UserError
+from lac.data.names import parse
 from lac.latency_bench import plot, run_latency
+from lac.report.scaling import actor_points
+from lac.report.sweep import seed_stats
 from lac.runtime.latency import Protocol, onnx_runner, summarize, time_calls
+from lac.runtime.zoo import ZooError, resolve
 
 
 def figure1_from_runs(
@@ -25,11 +30,6 @@ def figure1_from_runs(
     sample std) against the batch-1 latency of its trained artifact (a run's ``policy.onnx``, else the zoo's entry
     for its task and preset), all timed in one run of the harness. Writes the figure and, beside it, a JSON of every
     point; returns both."""
-    from lac.core.atomic import atomic_write_text
-    from lac.data.names import parse
-    from lac.report.sweep import seed_stats
-    from lac.runtime.zoo import ZooError, resolve
-
     groups: dict[str, list[dict]] = {}
     for r in rows:
         groups.setdefault(r["method"], []).append(r)
@@ -80,8 +80,7 @@ def actor_latencies(
     runs, its trained artifact where a run has ``policy.onnx`` (or its preset's zoo entry), else an untrained
     deterministic graph of the same shape (a deterministic actor's latency depends on its shape, not its
     weights); each says which it is."""
-    from lac.export import reference_actors as ref
-    from lac.report.scaling import actor_points
+    from lac.export import reference_actors as ref  # (JAX: lac.export's package imports it, so only where it is used)
 
     out = {}
     rng = np.random.default_rng(0)
@@ -108,9 +107,6 @@ def actor_latencies(
 
 def _zoo_artifact(row: dict) -> Path | None:
     """The zoo's artifact of a run's task and preset when the run is the preset as it is (no overrides)."""
-    from lac.data.names import parse
-    from lac.runtime.zoo import ZooError, resolve
-
     if row["method"] != row["preset"]:
         return None
     try:

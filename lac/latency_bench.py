@@ -7,11 +7,13 @@ Reference actors are exported with the same exporter (jax2onnx / jax2tf) as LAC 
 from __future__ import annotations
 
 import json
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+import lac
 from lac.core.errors import UserError
 from lac.runtime.latency import Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner, time_calls
 
@@ -25,7 +27,7 @@ UNTRAINED_NOTE = (
 
 
 def _jax_runner(fn, inputs):
-    import jax
+    import jax  # (the train extra: JAX only where the training side runs)
 
     f = jax.jit(fn)
     dev = [jax.device_put(x) for x in inputs]
@@ -72,8 +74,6 @@ def _actor_text(family: str, hidden, steps: int, noise: dict, critic_in_graph: b
 
 def _artifact_entry(path: Path) -> dict:
     """A LAC policy artifact (``.onnx``/``.tflite``, or a run dir holding one) and what it says of itself."""
-    import lac
-
     policy = lac.load(path)
     meta = policy.metadata
     preset = str(meta.get("preset", "lac"))
@@ -205,7 +205,7 @@ def run_latency(
     log=print,
 ) -> dict:
     """Measure every (graph, backend) pair; return the results document (JSON-able)."""
-    from lac.export import reference_actors as ref
+    from lac.export import reference_actors as ref  # (JAX: lac.export's package imports it, so only where it is used)
 
     protocol.validate()
     for b in backends:
@@ -235,7 +235,7 @@ def run_latency(
     bar = None
     total = len(jobs) * len(backends) * (protocol.iters)
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # (the train extra)
 
         bar = tqdm(total=total, desc="latency", unit="call", dynamic_ncols=True)
     results = []
@@ -322,8 +322,7 @@ _NATIVE_WORK: list = []  # the reference graphs' C sources, kept while their run
 def _native_reference(model: bytes, inputs):
     """A reference graph as C, compiled into the native cache; None for a graph the generator does not convert
     (a generative one: it takes noise, and its sampling loop uses operators beyond the deterministic set)."""
-    import tempfile
-
+    # (JAX: lac.export's package imports it, so only where it is used)
     from lac.export.c_actor import CExportError, generate
 
     if len(inputs) > 1:
@@ -367,10 +366,10 @@ def markdown_table(doc: dict) -> str:
 def plot(doc: dict, out: Path, scores: dict | None = None, title: str = "success vs latency") -> Path:
     """Success versus per-action latency (Figure 1): one point per method that has a score, with its spread over
     seeds (``score_std``, a vertical bar) where it has one; labels placed where they overlap no other label."""
-    import matplotlib
+    import matplotlib  # (the train extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (the train extra)
 
     scores = dict(scores or {})
     points = []

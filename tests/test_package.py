@@ -86,3 +86,28 @@ def test_no_function_in_the_package_is_over_80_lines():
         if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80
     ]
     assert not long, long
+
+
+def test_an_import_inside_a_function_outside_the_cli_says_why_it_is_deferred():
+    """Modules import at the top. An import inside a function (outside lac/cli, where deferring keeps --help fast)
+    defers an optional extra or a heavy import (JAX, the engines) and says which in a comment on its line or the
+    line above; it never hides a circle (import-linter's contracts check those)."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    silent = []
+    for py in sorted(root.glob("lac/**/*.py")):
+        rel = py.relative_to(root).as_posix()
+        if rel.startswith("lac/cli/"):
+            continue
+        lines = py.read_text().splitlines()
+        for fn in ast.walk(ast.parse("\n".join(lines))):
+            if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                continue
+            for node in ast.walk(fn):
+                if isinstance(node, (ast.Import, ast.ImportFrom)):
+                    here, above = lines[node.lineno - 1], lines[node.lineno - 2].strip()
+                    if "#" not in here and not above.startswith("#"):
+                        silent.append(f"{rel}:{node.lineno}: {here.strip()}")
+    assert not silent, "\n".join(sorted(set(silent)))

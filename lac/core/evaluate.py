@@ -8,6 +8,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from lac.core.video import prepare_headless
+
 # The two warnings that building an OGBench env prints on a headless machine, filtered by message
 # only while an env is built (every other warning still shows).
 _BOX_CAST = r".*precision lowered by casting to float32"
@@ -32,7 +34,7 @@ def fix_action_space(env):
     unwrapped env gets a one-off subclass whose ``action_space`` is one float32 Box, reseeded by
     every ``reset(seed=...)``. Envs without such a property are returned unchanged.
     """
-    from gymnasium.spaces import Box
+    from gymnasium.spaces import Box  # (deferred: gymnasium's import cost only where an environment is made)
 
     base = env.unwrapped
     cls = type(base)
@@ -96,12 +98,10 @@ def make_env(env_id: str, render: bool = False):
     (MuJoCo's EGL backend unless ``MUJOCO_GL`` says otherwise)."""
     kwargs: dict = {}
     if render:
-        from lac.core.video import prepare_headless
-
         prepare_headless()
         kwargs = {"render_mode": "rgb_array", "width": 256, "height": 256}
     with quiet_env_construction():
-        import gymnasium
+        import gymnasium  # (deferred: gymnasium's import cost only where an environment is made)
         import ogbench  # noqa: F401  (registers the envs)
 
         try:
@@ -156,7 +156,7 @@ def evaluate(
     successes, returns, lengths = [], [], []
     it = range(episodes)
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # (the train extra)
 
         it = tqdm(it, desc="eval", unit="ep", leave=False)
     for ep in it:
@@ -196,7 +196,7 @@ def _evaluate_batched(act, env_or_id, seeds, n, progress, recorder, per_episode)
     nxt = [0] * n  # each slot's position in its plan
     bar = None
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # (the train extra)
 
         bar = tqdm(total=episodes, desc="eval", unit="ep", leave=False)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ctypes
 import os
 import signal
+import subprocess
 from pathlib import Path
 
 
@@ -26,8 +27,6 @@ def die_with_parent(parent: int) -> None:
 
 def source_commit() -> str | None:
     """The commit of the checkout the package runs from (``+dirty`` with uncommitted changes); None outside git."""
-    import subprocess
-
     here = Path(__file__).resolve().parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=10)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lac.core.atomic import atomic_write
 from lac.core.errors import UserError
 
 FORMATS = (".gif", ".mp4")
@@ -95,9 +96,7 @@ class Recorder:
         frames, hold = self.frames, self.hold
         if not frames:
             raise VideoError("no frames were rendered (zero episodes?)")
-        from PIL import Image
-
-        from lac.core.atomic import atomic_write
+        from PIL import Image  # (the video extra)
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.suffix.lower() == ".gif":
@@ -109,7 +108,7 @@ class Recorder:
 
             atomic_write(self.path, write)
         else:
-            import imageio.v2 as imageio
+            import imageio.v2 as imageio  # (the video extra)
 
             tmp = self.path.with_name(f".{self.path.stem}.part.mp4")  # ffmpeg picks the container by extension
             with imageio.get_writer(tmp, fps=self.fps, format="FFMPEG", macro_block_size=1) as w:
@@ -122,7 +121,7 @@ class Recorder:
 
 def overlay(image: np.ndarray, text: str) -> np.ndarray:
     """The frame with ``text`` in a dark band along its top edge."""
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw  # (the video extra)
 
     im = Image.fromarray(image.astype(np.uint8))
     draw = ImageDraw.Draw(im)

@@ -31,7 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lac.core.atomic import atomic_write_text
 from lac.data.dataset import OfflineDataset
+from lac.runtime.integrity import sha256_file
 
 CACHE_VERSION = 2  # 2: sources listed (shards), stats in the manifest, built by streaming
 ARRAYS = ("observations", "actions", "rewards", "masks", "valids", "ends", "valid_index")
@@ -126,8 +128,6 @@ def build(
 
 
 def _build_locked(cdir: Path, sources: list[Path], load, shape, extra: dict, progress: bool) -> None:
-    from lac.core.atomic import atomic_write_text
-
     partial = cdir.with_name(cdir.name + ".partial")
     key = source_key(sources)
     shapes = [shape(p) for p in sources]
@@ -156,7 +156,7 @@ def _build_locked(cdir: Path, sources: list[Path], load, shape, extra: dict, pro
     offsets = np.concatenate([[0], np.cumsum([n for n, _, _ in shapes])])
     bar = None
     if progress and len(sources) > 1:
-        from tqdm import tqdm
+        from tqdm import tqdm  # (the train extra)
 
         bar = tqdm(total=len(sources), initial=state["done"], desc=f"cache {cdir.name}", unit="shard")
     for i in range(state["done"], len(sources)):
@@ -188,7 +188,6 @@ def _build_locked(cdir: Path, sources: list[Path], load, shape, extra: dict, pro
         at += len(rows)
     vi.flush()
     del out, vi
-    from lac.runtime.integrity import sha256_file
 
     records = {}
     for k in ARRAYS:
@@ -209,8 +208,6 @@ def _build_locked(cdir: Path, sources: list[Path], load, shape, extra: dict, pro
 
 def verify(cdir: Path) -> list[str]:
     """The arrays whose sha256 no longer matches the manifest (empty: the cache is intact)."""
-    from lac.runtime.integrity import sha256_file
-
     manifest = json.loads((Path(cdir) / "manifest.json").read_text())
     return [n for n, rec in manifest["arrays"].items() if sha256_file(Path(cdir) / f"{n}.npy") != rec["sha256"]]
 

@@ -40,7 +40,7 @@ def behaviour(rng: np.random.Generator, noise: float, random_prob: float):
 
 def pendulum_trajectories(episodes: int = 20, noise: float = 1.0, random_prob: float = 0.3, seed: int = 0) -> dict:
     """D4RL-style arrays (with ``next_observations``) of ``episodes`` logged Pendulum episodes, and their returns."""
-    import gymnasium
+    import gymnasium  # (deferred: gymnasium's import cost only where an environment is made)
 
     env = gymnasium.make(ENV_ID)
     rng = np.random.default_rng(seed)
@@ -67,7 +67,7 @@ def pendulum_trajectories(episodes: int = 20, noise: float = 1.0, random_prob: f
 
 def controller_return(episodes: int = 10, seed: int = 1000) -> float:
     """The noise-free controller's mean return (what an offline learner can at best recover)."""
-    import gymnasium
+    import gymnasium  # (deferred: gymnasium's import cost only where an environment is made)
 
     env = gymnasium.make(ENV_ID)
     rets = []

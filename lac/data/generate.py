@@ -27,14 +27,16 @@ import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 
 import numpy as np
 
+from lac import __version__
 from lac.core.atomic import atomic_savez, atomic_write_text
 from lac.core.errors import UserError
 from lac.core.procs import die_with_parent
-from lac.data.names import DatasetName, parse, shard_files
+from lac.data.names import DOWNLOAD_URL, DatasetName, parse, shard_files
 
 RECIPE_VERSION = 1
 SHARD_KEYS = ("observations", "actions", "terminals", "qpos", "qvel", "button_states")
@@ -64,12 +66,12 @@ _WORKER_CACHE: dict = {}
 
 
 def _make_env_and_oracles(env_name: str, recipe: Recipe):
-    import gymnasium
+    import gymnasium  # (deferred: gymnasium's import cost only where an environment is made)
     import ogbench.manipspace  # noqa: F401  (registers the envs)
-    from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle
-    from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle
-    from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle
-    from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle
+    from ogbench.manipspace.oracles.plan.button_plan import ButtonPlanOracle  # (the train extra)
+    from ogbench.manipspace.oracles.plan.cube_plan import CubePlanOracle  # (the train extra)
+    from ogbench.manipspace.oracles.plan.drawer_plan import DrawerPlanOracle  # (the train extra)
+    from ogbench.manipspace.oracles.plan.window_plan import WindowPlanOracle  # (the train extra)
 
     env = gymnasium.make(
         f"{env_name}-v0",
@@ -304,15 +306,14 @@ def _generate_locked(
 
     atomic_savez(val_path, assemble(range(train_eps, total)))
     atomic_savez(train_path, assemble(range(train_eps)))
-    import ogbench
+    import ogbench  # (the train extra)
 
     try:
-        import mujoco
+        import mujoco  # (the train extra)
 
         mujoco_version = mujoco.__version__
     except Exception:  # pragma: no cover
         mujoco_version = None
-    from lac import __version__
 
     prov = {
         "dataset": name.base,
@@ -369,8 +370,6 @@ def _run_workers(
 
 
 def _dist_version(dist: str) -> str | None:
-    from importlib.metadata import PackageNotFoundError, version
-
     try:
         return version(dist)
     except PackageNotFoundError:
@@ -378,8 +377,6 @@ def _dist_version(dist: str) -> str | None:
 
 
 def unavailable_message(name: DatasetName, data_dir=None) -> str:
-    from lac.data.names import DOWNLOAD_URL
-
     if name.sharded:
         d = shard_files(name, data_dir)[0][0].parent
         return (

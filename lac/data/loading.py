@@ -12,9 +12,12 @@ from pathlib import Path
 import numpy as np
 
 from lac.core.errors import UserError
+from lac.core.evaluate import fix_env, quiet_env_construction
+from lac.data import cache
 from lac.data.dataset import OfflineDataset
 from lac.data.generate import generate, provenance_path, unavailable_message
 from lac.data.names import DatasetName, dataset_files, parse, shard_files
+from lac.runtime.integrity import sha256_file
 
 
 class DatasetError(UserError, RuntimeError):
@@ -94,8 +97,6 @@ def verify_digests(train_path: Path, val_path: Path) -> str:
     Returns ``"verified"``, or ``"no provenance"`` for files without one (official OGBench files;
     their zip CRCs are still checked by `check_file`). A mismatch is a DatasetError.
     """
-    from lac.runtime.integrity import sha256_file
-
     prov_path = provenance_path(train_path)
     if not prov_path.exists():
         return "no provenance"
@@ -193,8 +194,6 @@ def load_singletask(
     goes through OGBench file by file and builds it. Where the cache cannot be written (a read-only data
     directory) a single-file dataset trains from memory, as before the cache; a sharded one needs it.
     """
-    from lac.data import cache
-
     name = dataset if isinstance(dataset, DatasetName) else parse(dataset)  # parsed once, by the caller or here
     if not name.singletask:
         raise DatasetError(
@@ -237,8 +236,8 @@ def load_singletask(
 def _load_file(name: DatasetName, env, train_path: Path, val_path: Path, split: str) -> OfflineDataset:
     """One file of a pair through OGBench (digests and zip checked first), relabelled for ``name``'s task exactly
     as ``ogbench.make_env_and_datasets`` relabels it, but reading only that file."""
-    import ogbench
-    from ogbench.relabel_utils import relabel_dataset
+    import ogbench  # (the train extra)
+    from ogbench.relabel_utils import relabel_dataset  # (the train extra)
 
     verify_digests(train_path, val_path)
     path = train_path if split == "train" else val_path
@@ -256,9 +255,7 @@ def _load_file(name: DatasetName, env, train_path: Path, val_path: Path, split: 
 
 
 def _make_singletask_env(name: DatasetName):
-    import ogbench
-
-    from lac.core.evaluate import fix_env, quiet_env_construction
+    import ogbench  # (the train extra)
 
     with quiet_env_construction():
         env = ogbench.make_env_and_datasets(name.ogbench_singletask_name, env_only=True)
@@ -267,8 +264,6 @@ def _make_singletask_env(name: DatasetName):
 
 def dataset_info(dataset: str, data_dir=None) -> dict:
     """Size, transitions, episodes, reward range, success fraction, cache and provenance of a dataset."""
-    from lac.data import cache
-
     name = parse(dataset)
     pairs = ensure_files(name, data_dir)
     info: dict = {"dataset": name.base, "files": {}}

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from lac.core.evaluate import quiet_env_construction
 from lac.data.dataset import OfflineDataset
 from lac.data.trajectories import TrajectoryDataError, check_action_bounds, first_nonfinite, flat_box
 
@@ -22,7 +23,7 @@ class MinariError(TrajectoryDataError):
 
 def _minari():
     try:
-        import minari
+        import minari  # (the minari extra)
     except ImportError as e:
         raise MinariError(
             "the minari package is not installed: pip install 'lac-rl[minari]' (or train from an .npz of trajectories)"
@@ -35,7 +36,7 @@ def open_dataset(dataset_id: str):
     minari = _minari()
     local = sorted(minari.list_local_datasets())
     if dataset_id not in local:
-        from minari.storage import get_dataset_path
+        from minari.storage import get_dataset_path  # (the minari extra)
 
         have = ", ".join(local) if local else "none"
         raise MinariError(
@@ -60,8 +61,6 @@ def env_ids(ds) -> tuple[str | None, str | None]:
 
 def recover_environment(dataset_id: str):
     """The environment the dataset records for evaluation (else the one that collected it), as Minari makes it."""
-    from lac.core.evaluate import quiet_env_construction
-
     try:
         with quiet_env_construction():
             return open_dataset(dataset_id).recover_environment(eval_env=True)
@@ -89,7 +88,7 @@ def load(dataset_id: str, progress: bool = False) -> tuple[OfflineDataset, objec
     last = np.zeros(rows, bool)
     episodes = ds.iterate_episodes()
     if progress:
-        from tqdm import tqdm
+        from tqdm import tqdm  # (the train extra)
 
         episodes = tqdm(episodes, total=n_ep, desc=f"reading {source}", unit="ep", leave=False)
     row = 0

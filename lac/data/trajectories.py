@@ -71,7 +71,7 @@ def read_arrays(path) -> dict[str, np.ndarray]:
 def _read_hdf5(path: Path) -> dict[str, np.ndarray]:
     """The top-level datasets of a D4RL-style HDF5 file (h5py reads numbers only; nothing is unpickled)."""
     try:
-        import h5py
+        import h5py  # (the minari extra)
     except ImportError as e:
         raise TrajectoryDataError(f"{path}: reading HDF5 needs h5py (pip install h5py, or the minari extra)") from e
     try:
@@ -132,7 +132,7 @@ def first_nonfinite(a: np.ndarray, chunk: int = 1 << 20) -> int | None:
 
 def flat_box(space, what: str, source: str):
     """``space`` if it is a flat Box (a 1-D vector of floats), else a clear error naming ``source``."""
-    from gymnasium.spaces import Box
+    from gymnasium.spaces import Box  # (deferred: gymnasium's import cost only where an environment is made)
 
     if not isinstance(space, Box) or len(space.shape) != 1:
         raise TrajectoryDataError(

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lac.core.evaluate import quiet_env_construction
 from lac.data import minari_data, trajectories
 from lac.data.dataset import OfflineDataset
 from lac.data.trajectories import TrajectoryDataError, box_dict, flat_box
@@ -37,9 +38,7 @@ def check_source(dataset: str) -> None:
 
 def make_gym_env(env_id: str):
     """A registered Gymnasium environment by id (``module:Env-v0`` imports its module first)."""
-    import gymnasium
-
-    from lac.core.evaluate import quiet_env_construction
+    import gymnasium  # (deferred: gymnasium's import cost only where an environment is made)
 
     try:
         with quiet_env_construction():
@@ -127,7 +126,7 @@ def load_own(
                 ) from None
             raise
         if obs_space is None:
-            from gymnasium.spaces import Box
+            from gymnasium.spaces import Box  # (deferred: gymnasium's import cost only where an environment is made)
 
             inf = np.full(ds.obs_dim, np.inf, np.float32)
             obs_space, act_space = Box(-inf, inf), Box(low.astype(np.float32), high.astype(np.float32))

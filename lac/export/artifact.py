@@ -14,6 +14,8 @@ import numpy as np
 
 from lac import __version__
 from lac.core.atomic import atomic_write_bytes, atomic_write_text
+from lac.data.loading import DatasetError
+from lac.data.user_data import to_env_action
 from lac.export.converters import onnx_from_jax, onnx_int8, tflite_from_jax
 from lac.export.gate import (
     ExportError,
@@ -23,7 +25,7 @@ from lac.export.gate import (
     success_gate,
 )
 from lac.export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
-from lac.runtime.backends import CHECK_NAME, NOISE_NAME, sidecar_path
+from lac.runtime.backends import CHECK_NAME, NOISE_NAME, LiteRTBackend, sidecar_path
 from lac.runtime.integrity import seal_json, seal_onnx, sha256_bytes
 
 FORMAT = "lac-policy"
@@ -52,9 +54,7 @@ def _actor_fn(run, state, act_space: dict) -> Callable:
     round to 1.0000001), then mapped affinely onto the action Box (identity for [-1, 1], as OGBench's).
     IDQL's and CAC's graphs hold their critic.
     """
-    import jax.numpy as jnp
-
-    from lac.data.user_data import to_env_action
+    import jax.numpy as jnp  # (the train extra: JAX only where the training side runs)
 
     policy = run.agent.policy(jax.device_get(state))
     lo, hi = act_space["low"], act_space["high"]
@@ -66,9 +66,7 @@ def _actor_fn(run, state, act_space: dict) -> Callable:
 def _scored_fn(run, state, act_space: dict) -> Callable:
     """``(obs, noise) -> (B, N*A + N)``: a ranking family's candidates (in the Box's units) and their scores,
     the deployed graph before its selection (what ``selection_parity`` explains flips with)."""
-    import jax.numpy as jnp
-
-    from lac.data.user_data import to_env_action
+    import jax.numpy as jnp  # (the train extra: JAX only where the training side runs)
 
     scored = run.agent.scored_policy(jax.device_get(state))
 
@@ -86,7 +84,7 @@ def with_input_check(act: Callable) -> Callable:
     The runtime reads this one number instead of scanning the observation in Python (about 1.5 us
     of a 10 us call); IEEE arithmetic keeps the compilers from folding ``x - x`` to 0.
     """
-    import jax.numpy as jnp
+    import jax.numpy as jnp  # (the train extra: JAX only where the training side runs)
 
     def act_checked(obs, *noise):
         return act(obs, *noise), jnp.sum(obs - obs, axis=-1)
@@ -112,7 +110,7 @@ def to_onnx_bytes(act: Callable, obs_dim: int, opset: int, noise_shape: tuple = 
 
 
 def _onnx_runner(model: bytes) -> Callable:
-    import onnxruntime as ort
+    import onnxruntime as ort  # (deferred: the engine loads only where a policy is served)
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
@@ -129,7 +127,7 @@ def _onnx_runner(model: bytes) -> Callable:
 
 
 def with_onnx_metadata(model: bytes, metadata: dict) -> bytes:
-    import onnx
+    import onnx  # (the export extra)
 
     proto = onnx.load_from_string(model)
     del proto.metadata_props[:]
@@ -156,8 +154,6 @@ def to_tflite_bytes(
 
 
 def _tflite_runner(model: bytes) -> Callable:
-    from lac.runtime.backends import LiteRTBackend
-
     backend = LiteRTBackend(model, threads=1)
     return backend.run
 
@@ -223,8 +219,7 @@ def restore_actor(
     run_dir: Path, checkpoint_file: str | Path | None, inference: dict | None, opts: ExportOptions
 ) -> _Actor:
     """The run's latest (or given) checkpoint, its recorded spaces and the parity set (checks what exports)."""
-    from lac.data.loading import DatasetError
-    from lac.run.train import restore
+    from lac.run.train import restore  # (the training side, JAX: only where it is used)
 
     run, state, step, ckpt_path = restore(run_dir, checkpoint_file, make_env=False, inference=inference)
     obs_dim, act_dim = run.agent.obs_dim, run.agent.act_dim
@@ -400,7 +395,7 @@ def build_artifact(
 
 def _metadata(a: _Actor, fmt: str, parity: dict, seconds: float, quantize: str | None, inference: dict | None) -> dict:
     """The artifact's description: what it is, what it was trained as, its spaces and its gate's figures."""
-    from lac.run import checkpoint as ckpt
+    from lac.run import checkpoint as ckpt  # (the training side, JAX: only where it is used)
 
     run, family = a.run, a.run.agent.family
     noise_shape = tuple(family.noise_shape())

@@ -19,9 +19,14 @@ from typing import Any
 import numpy as np
 
 from lac.core.atomic import atomic_write_text
+from lac.core.errors import UserError
+from lac.data.loading import DatasetError, load_singletask
 from lac.export.c_actor import DEFAULT_BLOCK, CExportError, generate
 from lac.export.gate import ExportError, ExportOptions, ParityError, refuse_a_failed_gate, success_gate
 from lac.export.parity import TOLERANCE, measure
+from lac.export.parity import parity_observations as draw
+from lac.runtime import native
+from lac.runtime.backends import BackendError, OnnxBackend
 from lac.runtime.integrity import sha256_bytes
 
 C_TOLERANCE = TOLERANCE["onnx"]
@@ -44,9 +49,8 @@ def _source(
     """The float ONNX graph of a run directory (exported here, behind its own gate) or of a ``.onnx`` file, and the
     reference it is checked against; for ``int8`` from an ``.onnx`` file, the parity set and calibration take its
     dataset when it is on this machine (loaded for int8 only: a float32 export's parity set needs no data)."""
+    # (JAX: lac.export's package imports it, so only where it is used)
     from lac.export.artifact import build_artifact, restore_actor
-    from lac.export.parity import parity_observations as draw
-    from lac.runtime.backends import BackendError, OnnxBackend
 
     if source.is_file():
         try:
@@ -81,8 +85,6 @@ def _local_dataset_obs(dataset: str | None) -> np.ndarray | None:
     """The observations of the artifact's training dataset if it is on this machine (nothing is generated)."""
     if not dataset:
         return None
-    from lac.core.errors import UserError
-    from lac.data.loading import DatasetError, load_singletask
 
     try:
         _, train, _ = load_singletask(dataset, make_env=False, with_val=False, progress=False)
@@ -94,6 +96,7 @@ def _local_dataset_obs(dataset: str | None) -> np.ndarray | None:
 def _int8_calibration(dataset_obs: np.ndarray | None, low: np.ndarray, high: np.ndarray) -> np.ndarray:
     """The int8 C actor's calibration: 1,024 dataset observations (another draw than the parity set's), the states a
     deployed policy meets; without a dataset, the parity set's distribution (in-box random observations)."""
+    # (JAX: lac.export's package imports it, so only where it is used)
     from lac.export.artifact import calibration_observations
 
     if dataset_obs is not None and len(dataset_obs):
@@ -128,8 +131,6 @@ class _Builds:
 
     def __call__(self, precision: str, figures: dict | None = None) -> tuple[str, str, Any]:
         """``(source, header, backend)`` of the actor in ``precision``; its description carries ``figures``."""
-        from lac.runtime.native import NativeBackend, build, choose_compiler
-
         d = dict(self.desc, precision=precision, **(figures or {}))
         cal = self.ref.calibration if precision == "int8" else None
         src, hdr, _ = generate(self.ref.model, self.h_name, d, precision=precision, block=self.block, calibration=cal)
@@ -139,9 +140,9 @@ class _Builds:
         (tmp / self.c_name).write_text(src)
         (tmp / self.h_name).write_text(hdr)
         if precision not in self.compiler:  # timed once per precision
-            self.compiler[precision] = choose_compiler(src.encode(), hdr.encode(), True)[0]
-        lib = build(tmp / self.c_name, out=tmp / "policy.so", cc=self.compiler[precision])
-        return src, hdr, NativeBackend(lib, source=str(tmp / self.c_name))
+            self.compiler[precision] = native.choose_compiler(src.encode(), hdr.encode(), True)[0]
+        lib = native.build(tmp / self.c_name, out=tmp / "policy.so", cc=self.compiler[precision])
+        return src, hdr, native.NativeBackend(lib, source=str(tmp / self.c_name))
 
 
 def _description(ref: _Reference) -> dict:
@@ -192,11 +193,9 @@ def _int8_gate(
 
 
 def _check_can_export(source: Path) -> None:
-    from lac.runtime.native import find_compiler
-
     if not source.exists():
         raise ExportError(f"{source} does not exist (a run directory or a policy .onnx)")
-    if find_compiler() is None:
+    if native.find_compiler() is None:
         raise ExportError(
             "the C export compiles its output for the parity gate and needs a C compiler (cc, gcc "
             "or clang; $CC): e.g. apt-get install gcc"

@@ -6,6 +6,8 @@ LAC actors and the latency harness's reference actors go through these same two 
 from __future__ import annotations
 
 import contextlib
+import logging
+import os
 import tempfile
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -28,7 +30,7 @@ def onnx_from_jax(
     Opset 20 has a Gelu operator: each tanh-GELU is one node instead of nine elementwise ones
     (ONNX Runtime runs the [256]x2 actor in about half the time at batch 1).
     """
-    from jax2onnx import to_onnx
+    from jax2onnx import to_onnx  # (the export extra)
 
     names = [output_name] if isinstance(output_name, str) else list(output_name)
     model = to_onnx(
@@ -38,14 +40,11 @@ def onnx_from_jax(
 
 
 def _tensorflow():
-    import logging
-    import os
-
     os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")  # TensorFlow's C++ start-up chatter
     logging.getLogger("absl").setLevel(logging.ERROR)  # "unsaved custom gradients": we never take gradients
     try:
-        import tensorflow as tf
-        from jax.experimental import jax2tf
+        import tensorflow as tf  # (the tflite extra)
+        from jax.experimental import jax2tf  # (the train extra: JAX only where the training side runs)
     except ImportError as e:
         raise UserError("TFLite export needs TensorFlow: pip install 'lac-rl[tflite]'") from e
     return tf, jax2tf
@@ -93,8 +92,6 @@ def tflite_from_jax(
 @contextlib.contextmanager
 def _quiet_root_logger():
     """onnxruntime.quantization logs to the root logger (installing a stderr handler on it); undo both."""
-    import logging
-
     root = logging.getLogger()
     handlers, level = root.handlers[:], root.level
     logging.disable(logging.WARNING)
@@ -113,8 +110,8 @@ def onnx_int8(model: bytes, calibration: np.ndarray, input_name: str, batch: int
     ONNX Runtime's CPU kernels fuse QDQ around Gemm for them, not for int8 activations (13x slower
     here). No pre-processing: jax2onnx's graph already carries the shapes it needs.
     """
-    import onnx
-    from onnxruntime.quantization import (
+    import onnx  # (the export extra)
+    from onnxruntime.quantization import (  # (deferred: the engine loads only where a policy is served)
         CalibrationDataReader,
         CalibrationMethod,
         QuantFormat,

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from lac.core.errors import UserError
+from lac.core.evaluate import evaluate, make_env
 
 QUANTIZE = (None, "int8")
 DEFAULT_MAX_SUCCESS_DROP = 0.05  # 5 points of success over the gate's episodes
@@ -60,15 +61,11 @@ class ExportOptions:
 
 
 def _evaluate(*args, **kwargs):
-    from lac.core.evaluate import evaluate
-
     return evaluate(*args, **kwargs)
 
 
 def success_gate(float_run: Callable, int8_run: Callable, env_id: str, options: ExportOptions) -> dict:
     """Success of the float and the int8 artifact over the same ``options.gate_episodes`` seeded episodes."""
-    from lac.core.evaluate import make_env
-
     episodes, seed = options.gate_episodes, options.gate_seed
     env = make_env(env_id)
     out = {"episodes": int(episodes), "seed": int(seed), "max_success_drop": float(options.max_success_drop)}

@@ -40,7 +40,7 @@ class _Op:
 
 
 def _attr(node, name, default=None):
-    import onnx
+    import onnx  # (the export extra)
 
     for a in node.attribute:
         if a.name == name:
@@ -51,8 +51,8 @@ def _attr(node, name, default=None):
 
 def read_graph(model: bytes) -> dict:
     """The actor graph as a list of row operations: inputs and their widths, ops, the action output."""
-    import onnx
-    from onnx import numpy_helper
+    import onnx  # (the export extra)
+    from onnx import numpy_helper  # (the export extra)
 
     proto = onnx.load_from_string(model)
     g = proto.graph

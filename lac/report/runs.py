@@ -6,16 +6,15 @@ import dataclasses
 import json
 from pathlib import Path
 
-from lac.config import RESUME_SETTINGS, Config, make_config
+from lac.config import RESUME_SETTINGS, Config, ConfigError, make_config, resolve
 from lac.core.errors import UserError
 from lac.run.build import load_config
 from lac.run.records import final_score, read_jsonl
+from lac.sweep.cell import cell_conflicts, sweep_id
 
 
 def _preset_config(cfg: Config) -> Config:
     """The preset's configuration for the run's data (an own-data family without a default alpha keeps the run's)."""
-    from lac.config import ConfigError
-
     try:
         return make_config(cfg.preset, env=cfg.env, dataset=cfg.dataset)
     except ConfigError:
@@ -109,8 +108,6 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
         cfg = _recorded_config(d) if started else planned[str(d)]
         conflicts = []
         if started and str(d) in planned:  # what the sweep resumes it with (as lac.sweep.cell.run_cell does)
-            from lac.sweep.cell import cell_conflicts, sweep_id
-
             conflicts = cell_conflicts(d, json.loads(planned[str(d)].to_json()), sweep_id(d.parent.parent))
             cfg = dataclasses.replace(cfg, **{k: getattr(planned[str(d)], k) for k in RESUME_SETTINGS})
         evals = read_jsonl(d / "eval.jsonl")
@@ -163,8 +160,6 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
 def _recorded_config(run_dir: Path) -> Config:
     """A run's config.json with the per-environment defaults the trainer fills filled in: a run written before
     such a field existed (e.g. ``expectile``) recorded none, and is the default's run, not another configuration."""
-    from lac.config import ConfigError, resolve
-
     cfg = load_config(run_dir)
     try:
         return resolve(cfg)
@@ -373,10 +368,10 @@ def markdown(rows: list[dict], at=(10_000, 20_000)) -> str:
 
 
 def plot(rows: list[dict], out: Path, title: str | None = None) -> Path:
-    import matplotlib
+    import matplotlib  # (the train extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (the train extra)
 
     if not any(r["evals"] for r in rows):
         raise UserError("no run has an evaluation yet; nothing to plot")

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from lac.core.errors import UserError
 from lac.report.sweep import seed_stats
 
@@ -160,17 +162,15 @@ def actor_markdown(rows: list[dict], latency: dict | None = None) -> str:
 
 
 def _plt():
-    import matplotlib
+    import matplotlib  # (the train extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (the train extra)
 
     return matplotlib, plt
 
 
 def _line(ax, xs, cs, label, marker="o"):
-    import numpy as np
-
     done = [(x, c) for x, c in zip(xs, cs) if c["mean"] is not None]
     if not done:
         return
@@ -203,8 +203,6 @@ def depth_figure(rows: list[dict], out: Path) -> Path:
 
 def nstep_figure(rows: list[dict], out: Path) -> Path:
     """Figure 4: the n-step x depth heatmap of the residual categorical critic, each cell's score printed."""
-    import numpy as np
-
     pts = nstep_points(rows)
     if not any(c["mean"] is not None for c in pts.values()):
         raise UserError("no finished run of the residual categorical critic ([256]x2 actor) to draw")

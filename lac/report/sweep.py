@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
+import numpy as np
+
+from lac.config import Config
 from lac.core.errors import UserError
 from lac.report.runs import seed_label
+from lac.sweep.cell import is_sweep_dir, load_cells
 
 
 def expand_run_dirs(paths) -> tuple[list[Path], list[str], dict]:
     """Run directories from run directories and sweep directories (every cell of a sweep, started or not);
     the sweep specs met (their text); and each sweep cell's planned Config, by its run directory."""
-    from lac.config import Config
-    from lac.sweep.cell import is_sweep_dir, load_cells
-
     dirs, specs, planned = [], [], {}
     for p in map(Path, paths):
         if is_sweep_dir(p):
@@ -52,8 +54,6 @@ SPREAD = (
 def seed_stats(values: list[float]) -> dict:
     """The seeds' values summarised: mean, sample std (ddof 1; None for one seed), count, range, and a 95% bootstrap
     confidence interval of the mean (None for fewer than two seeds)."""
-    import numpy as np
-
     a = np.asarray(values, float)
     if not len(a):
         return {"mean": None, "std": None, "n": 0, "min": None, "max": None, "ci95": None}
@@ -70,8 +70,7 @@ def seed_stats(values: list[float]) -> dict:
 def bootstrap_ci(values, confidence: float = 0.95, resamples: int = 10_000) -> list[float]:
     """The percentile bootstrap interval of the mean (seeded: the same seeds give the same interval). BCa, scipy's
     default, needs more than two seeds to estimate its acceleration, so the percentile method is used throughout."""
-    import numpy as np
-    from scipy import stats
+    from scipy import stats  # (the train extra: scipy comes with JAX)
 
     a = np.asarray(values, float)
     if np.all(a == a[0]):  # no spread: every resample's mean is the mean
@@ -253,11 +252,10 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
 def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Path:
     """A grid of panels (a row per environment, a panel per task); per configuration the mean success over
     seeds at each evaluation with a ± sample-std band (none for one seed)."""
-    import matplotlib
-    import numpy as np
+    import matplotlib  # (the train extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (the train extra)
 
     t = sweep_tables(rows)
     if not any(r["evals"] for r in rows):
@@ -292,8 +290,6 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, title="mean over seeds, band ± sample std", title_fontsize=7)
     if title:
-        import textwrap
-
         fig.suptitle(textwrap.fill(title, width=int(14 * fig.get_figwidth())), fontsize=10)
     fig.tight_layout()
     fig.savefig(out, dpi=110)

@@ -4,12 +4,13 @@ the score (Appendix B)."""
 from __future__ import annotations
 
 import csv
+import io
 import json
 from pathlib import Path
 
 import numpy as np
 
-from lac.core.atomic import atomic_write_text
+from lac.core.atomic import atomic_write, atomic_write_text
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -40,15 +41,11 @@ def write_csv(jsonl: Path, csv_path: Path) -> None:
     keys = list(dict.fromkeys(k for r in rows for k in r))
 
     def write(f):
-        import io
-
         buf = io.StringIO()
         w = csv.DictWriter(buf, fieldnames=keys)
         w.writeheader()
         w.writerows(rows)
         f.write(buf.getvalue().encode())
-
-    from lac.core.atomic import atomic_write
 
     atomic_write(csv_path, write)
 
@@ -60,10 +57,10 @@ def plot_curves(run_dir: Path) -> Path | None:
     metrics = read_jsonl(run_dir / "metrics.jsonl")
     if not evals and not metrics:
         return None
-    import matplotlib
+    import matplotlib  # (the train extra)
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # (the train extra)
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
     if evals and all(e.get("success") is not None for e in evals):

@@ -36,8 +36,8 @@ class TensorBoard:
 
     def __init__(self, run_dir: Path, start: int) -> None:
         try:
-            from tensorboard.compat.proto import event_pb2, summary_pb2
-            from tensorboard.summary.writer.event_file_writer import EventFileWriter
+            from tensorboard.compat.proto import event_pb2, summary_pb2  # (the tensorboard extra)
+            from tensorboard.summary.writer.event_file_writer import EventFileWriter  # (the tensorboard extra)
         except ImportError as e:
             raise UserError(
                 "--log-to tensorboard needs the tensorboard package: pip install 'lac-rl[tensorboard]'"
@@ -78,7 +78,7 @@ class WandB:
 
     def __init__(self, run_dir: Path, start: int, config: dict, log: Callable[[str], None] = print) -> None:
         try:
-            import wandb
+            import wandb  # (the wandb extra)
         except ImportError as e:
             raise UserError("--log-to wandb needs the wandb package: pip install 'lac-rl[wandb]'") from e
         self.dir = Path(run_dir) / "wandb"

@@ -169,7 +169,7 @@ class OnnxBackend(_PerThread):
         self, model: bytes, threads: int = 1, source: str = "<bytes>", providers: Sequence[str] | None = None
     ) -> None:
         try:
-            import onnxruntime as ort
+            import onnxruntime as ort  # (deferred: the engine loads only where a policy is served)
         except ImportError as e:  # pragma: no cover - part of the base install
             raise BackendError("onnxruntime is not installed: pip install lac-rl") from e
         chosen = list(providers) if providers else ["CPUExecutionProvider"]
@@ -296,7 +296,7 @@ class LiteRTBackend(_PerThread):
         if len(model) < 8 or model[4:8] != b"TFL3":
             raise BackendError(f"{source} is not a TFLite flatbuffer (no TFL3 identifier)")
         try:
-            from ai_edge_litert.interpreter import Interpreter
+            from ai_edge_litert.interpreter import Interpreter  # (the litert extra)
         except ImportError as e:
             raise BackendError("LiteRT is not installed: pip install 'lac-rl[litert]' (ai-edge-litert alone)") from e
         self._Interpreter = Interpreter

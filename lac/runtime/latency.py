@@ -11,11 +11,13 @@ import platform
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
+from importlib.metadata import version
 from typing import Any
 
 import numpy as np
 
 from lac.runtime.backends import keep_alive
+from lac.runtime.native import NativeBackend
 
 
 @dataclass(frozen=True)
@@ -68,7 +70,7 @@ def summarize(seconds: np.ndarray, batch: int = 1) -> dict:
 
 
 def onnx_runner(model: bytes, inputs: Sequence[np.ndarray], threads: int = 1) -> Callable[[], object]:
-    import onnxruntime as ort
+    import onnxruntime as ort  # (deferred: the engine loads only where a policy is served)
 
     so = ort.SessionOptions()
     so.intra_op_num_threads = threads
@@ -81,7 +83,7 @@ def onnx_runner(model: bytes, inputs: Sequence[np.ndarray], threads: int = 1) ->
 
 
 def tflite_runner(model: bytes, inputs: Sequence[np.ndarray], threads: int = 1) -> Callable[[], object]:
-    from ai_edge_litert.interpreter import Interpreter
+    from ai_edge_litert.interpreter import Interpreter  # (the litert extra)
 
     interp = Interpreter(model_content=model, num_threads=threads)
     details = interp.get_input_details()
@@ -108,8 +110,6 @@ def native_runner(path: str | os.PathLike[str], inputs: Sequence[np.ndarray]) ->
 
     ``path``: a ``.c`` actor (compiled into the native cache on first use) or a built library with its record.
     """
-    from lac.runtime.native import NativeBackend
-
     backend = NativeBackend.from_path(path)
     x = np.ascontiguousarray(inputs[0], np.float32)
     y = np.empty((x.shape[0], backend.act_dim), np.float32)
@@ -137,8 +137,6 @@ def machine_info() -> dict[str, Any]:
     versions = {"python": platform.python_version(), "numpy": np.__version__}
     for mod in ("onnxruntime", "ai_edge_litert", "jax", "jaxlib", "jax2onnx", "tensorflow"):
         try:
-            from importlib.metadata import version
-
             versions[mod] = version(mod.replace("_", "-"))
         except Exception:
             continue

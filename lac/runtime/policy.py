@@ -16,6 +16,7 @@ import numpy.typing as npt
 from lac.runtime.backends import BACKENDS, BackendError, Engine, LiteRTBackend, OnnxBackend
 from lac.runtime.errors import LoadError
 from lac.runtime.native import NativeBackend
+from lac.runtime.zoo import resolve as zoo_resolve
 
 if TYPE_CHECKING:
     from gymnasium.spaces import Box
@@ -32,7 +33,7 @@ SUFFIX = {".onnx": "onnxruntime", ".tflite": "litert", ".c": "native", ".so": "n
 
 
 def _box(space: dict) -> Box:
-    from gymnasium.spaces import Box
+    from gymnasium.spaces import Box  # (deferred: gymnasium's import cost only where an environment is made)
 
     shape = tuple(int(s) for s in space["shape"])
     low = np.asarray(space["low"], dtype=np.float32).reshape(shape)
@@ -344,8 +345,6 @@ def load(
         ValueError: An unknown backend name.
     """
     if str(path).startswith("zoo:"):  # a zoo entry shipped with the package (lac.runtime.zoo)
-        from lac.runtime.zoo import resolve as zoo_resolve
-
         path = zoo_resolve(str(path))
     path = _resolve(Path(path))
     backend = _backend_for(path, backend, providers)

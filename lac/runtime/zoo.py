@@ -12,9 +12,11 @@ from __future__ import annotations
 import json
 import os
 import platform
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
+from lac.runtime.compilers import cpu_model_and_flags
 from lac.runtime.errors import LoadError
 
 PREFIX = "zoo:"
@@ -43,9 +45,6 @@ def replay_platform() -> dict[str, str | None]:
     """Where a card's per-episode returns replay exactly: the CPU's architecture and widest vector extension (ONNX
     Runtime picks its kernels by it) and the inference engine's and simulator's versions. Elsewhere an action can
     differ by a rounding (1e-7), and a closed-loop episode can part from the card's from there on."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    from lac.runtime.compilers import cpu_model_and_flags
 
     flags = set(cpu_model_and_flags()[1].split())
     simd = next((v for v in ("avx512f", "avx2", "avx", "asimd", "neon") if v in flags), None)

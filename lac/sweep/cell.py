@@ -7,6 +7,7 @@ run at once), refuses a run of another configuration, and trains, resumes or ski
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import dataclasses
 import errno
@@ -18,6 +19,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from lac.config import RESUME_SETTINGS, Config
 from lac.core.errors import UserError
 from lac.core.procs import die_with_parent
 from lac.sweep.spec import Cell
@@ -30,16 +32,12 @@ CONFLICT_EXIT = 65  # the run directory holds a run of another configuration (a 
 
 
 def _with_defaults(cfg: dict) -> dict:
-    from lac.config import Config
-
     defaults = {f.name: f.default for f in dataclasses.fields(Config)}
     return {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in defaults.items()}, **cfg}
 
 
 def _learning(cfg: dict) -> dict:
     """The fields that change what a run learns (a resumed run may change only ``RESUME_SETTINGS``)."""
-    from lac.config import RESUME_SETTINGS
-
     return {k: v for k, v in cfg.items() if k not in RESUME_SETTINGS}
 
 
@@ -199,8 +197,7 @@ def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | Non
     except BlockingIOError:
         print(f"{run_dir} is being trained by another process", file=sys.stderr)
         return BUSY_EXIT
-    from lac.config import Config
-    from lac.run.train import train
+    from lac.run.train import train  # (the training side, JAX: only where it is used)
 
     cfg = Config.from_dict(cell.config)
     ident = record.get("id")
@@ -217,8 +214,6 @@ def run_cell(sweep_dir: str | os.PathLike[str], name: str, cpus: list[int] | Non
         return 0
     os.environ["LAC_SWEEP_ID"] = ident or ""  # the run's history records which sweep trained it
     if state == "partial":  # the spec's steps, evaluation and bookkeeping reach the resumed run
-        from lac.config import RESUME_SETTINGS
-
         train(run_dir=run_dir, resume=True, settings={k: cell.config[k] for k in RESUME_SETTINGS if k in cell.config})
     else:
         train(cfg, run_dir=run_dir)
@@ -229,8 +224,7 @@ def run_cells(sweep_dir: str | os.PathLike[str], names: list[str], cpus: list[in
     """Several seeds of one configuration trained as one vmapped state in this process (``lac sweep
     --seeds-together``): all new, or all resumed at one step. A group that cannot go together (a finished,
     conflicting or missing cell among them, runs at different steps, fused updates) runs its cells one by one."""
-    from lac.config import RESUME_SETTINGS, Config
-    from lac.run.multiseed import train_seeds
+    from lac.run.multiseed import train_seeds  # (the training side, JAX: only where it is used)
 
     settle(cpus)
     sweep_dir = Path(sweep_dir)
@@ -285,8 +279,6 @@ def cell_command(
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m lac.sweep.cell _cell SWEEP_DIR NAME [--cpus 0,1] [--parent PID]`` (the per-run process;
     ``_cells SWEEP_DIR NAME,NAME,...``: seeds of one configuration together)."""
-    import argparse
-
     p = argparse.ArgumentParser(prog="python -m lac.sweep.cell")
     p.add_argument("command", choices=["_cell", "_cells"])
     p.add_argument("sweep_dir")

@@ -42,6 +42,8 @@ from typing import TYPE_CHECKING
 
 from lac.core.atomic import atomic_write_text
 from lac.core.errors import UserError
+from lac.data import generate as generation  # (called through the module: tests stand in for it)
+from lac.data.names import parse, shard_files
 from lac.sweep.cell import (
     BUSY_EXIT,
     CONFLICT_EXIT,
@@ -123,7 +125,7 @@ class _View:
         self.total = sum(planned_steps(c.config) for c in cells)
         self.bar = None
         if progress:
-            from tqdm import tqdm
+            from tqdm import tqdm  # (the train extra)
 
             # Steps already done before this invocation count as initial, so the rate (and ETA) is this one's.
             initial = min(self.total, sum(current_step(sweep_dir / "runs" / c.name) for c in cells))
@@ -311,9 +313,6 @@ def _cores() -> list[int]:
 def _generate_data(cells: list[Cell], state: dict[str, str], view: _View, log: Log) -> None:
     """Generate each missing dataset that queued runs would generate, once, on all the sweep's cores, before
     they start: otherwise the first run generates it on its own share while the others wait for it."""
-    from lac.data.generate import generate
-    from lac.data.names import parse, shard_files
-
     wanted: dict[tuple[str, str | None], DatasetName] = {}
     for c in cells:
         cfg = c.config
@@ -329,7 +328,7 @@ def _generate_data(cells: list[Cell], state: dict[str, str], view: _View, log: L
     for (base, data_dir), name in wanted.items():
         view.write(f"generating {base} for the sweep's runs first ({workers} workers)", log)
         try:
-            generate(name, data_dir, workers=workers, progress=view.bar is not None)
+            generation.generate(name, data_dir, workers=workers, progress=view.bar is not None)
         except UserError as e:  # the runs that need it fail with this error, the others go on
             view.write(f"could not generate {base}: {e}", log)
 
@@ -436,7 +435,7 @@ def _ray(
     poll: float,
 ) -> None:
     try:
-        import ray
+        import ray  # (the ray extra)
     except ImportError as e:
         raise UserError("the ray engine needs Ray: pip install 'lac-rl[ray]'") from e
     if not ray.is_initialized():

@@ -13,7 +13,9 @@ import re
 import tomllib
 from pathlib import Path
 
+from lac.config import Config, ConfigError, make_config
 from lac.core.errors import UserError
+from lac.data.names import parse
 
 SPEC_KEYS = {"name", "envs", "presets", "seeds", "set", "grid", "variants", "retries", "zoo_seed"}
 RESERVED = {"env": "envs", "preset": "presets", "seed": "seeds"}
@@ -68,8 +70,6 @@ def _token(value: object) -> str:
 
 def expand(spec: dict) -> list[Cell]:
     """Every cell of the spec with its resolved config; all errors are raised here, before any run."""
-    from lac.config import Config, ConfigError, make_config
-
     unknown = set(spec) - SPEC_KEYS
     if unknown:
         raise SweepSpecError(f"unknown spec keys {sorted(unknown)}; a spec has {sorted(SPEC_KEYS)}")
@@ -107,7 +107,6 @@ def expand(spec: dict) -> list[Cell]:
     for preset, seed in zoo_seed.items():
         if preset not in presets or not isinstance(seed, int) or isinstance(seed, bool) or seed not in seeds:
             raise SweepSpecError(f"[zoo_seed] {preset} = {seed!r}: name one of the spec's presets and one of its seeds")
-    from lac.data.names import parse
 
     own_data = "dataset" in fixed or "dataset" in grid  # envs are then only the runs' names
     for env in [] if own_data else envs:

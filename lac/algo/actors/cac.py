@@ -8,6 +8,7 @@ import numpy as np
 
 from lac.algo.actors.base import Generative, LossInputs, Traits, clip_action
 from lac.algo.actors.idql import per_candidate, select_best, step_noise
+from lac.algo.networks import CACNet
 
 SIGMA_MIN, SIGMA_MAX, SIGMA_DATA, RHO = 0.002, 80.0, 0.5, 7.0
 
@@ -113,8 +114,6 @@ class CAC(Generative):
 
     @property
     def net(self):
-        from lac.algo.networks import CACNet
-
         return CACNet(tuple(self.cfg.actor_hidden), self.act_dim)
 
     def chain(self, params, obs, noise):

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from lac.algo.actors.base import Generative, LossInputs, Traits, clip_action, clipped
+from lac.algo.networks import IDQLNoiseNet
 
 
 def vp_schedule(steps: int, beta_min: float = 0.1, beta_max: float = 10.0) -> np.ndarray:
@@ -93,13 +94,11 @@ class IDQL(Generative):
 
     @property
     def net(self):
-        from lac.algo.networks import IDQLNoiseNet
-
         hidden = self.cfg.actor_hidden
         return IDQLNoiseNet(width=hidden[0], blocks=len(hidden), outputs=self.act_dim)
 
     def actor_optimizer(self):
-        import optax
+        import optax  # (the train extra)
 
         return clipped(self.cfg, optax.adamw(optax.cosine_decay_schedule(self.cfg.lr, IDQL_DECAY_STEPS)))
 
