@@ -111,3 +111,57 @@ def test_an_import_inside_a_function_outside_the_cli_says_why_it_is_deferred():
                     if "#" not in here and not above.startswith("#"):
                         silent.append(f"{rel}:{node.lineno}: {here.strip()}")
     assert not silent, "\n".join(sorted(set(silent)))
+
+
+def test_the_package_has_no_import_cycle_not_even_through_a_deferred_import():
+    """The module graph of lac (every import statement, those inside functions too, as import-linter's grimp reads
+    them; annotations under TYPE_CHECKING aside) has no strongly connected component of two or more modules."""
+    import grimp
+
+    graph = grimp.build_graph("lac", exclude_type_checking_imports=True)
+    edges = {m: {i for i in graph.find_modules_directly_imported_by(m) if i in graph.modules} for m in graph.modules}
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    cycles: list[list[str]] = []
+
+    def visit(v: str) -> None:  # Tarjan's strongly connected components
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        for w in edges[v]:
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for m in sorted(edges):
+        if m not in index:
+            visit(m)
+    assert len(edges) > 80 and not cycles, cycles
+
+
+def test_no_module_imports_another_modules_private_name():
+    """A name with a leading underscore stays in its module: no ``from lac.x import _name`` anywhere in lac/."""
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    private = [
+        f"{py.relative_to(root)}:{node.lineno} {node.module}.{alias.name}"
+        for py in sorted(root.glob("lac/**/*.py"))
+        for node in ast.walk(ast.parse(py.read_text()))
+        if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("lac")
+        for alias in node.names
+        if alias.name.startswith("_") and not alias.name.startswith("__")
+    ]
+    assert not private, private

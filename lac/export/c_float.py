@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lac.export.onnx_graph import CExportError, _Op
+from lac.export.onnx_graph import CExportError, RowOp
 
 # tanh(x) ~ x P(x^2) / Q(x^2) on [-9, 9] (beyond: +-1, where float tanh is 1 within 3e-8). The
 # coefficients were fitted here by weighted linear least squares on Chebyshev nodes (float64); in
@@ -142,7 +142,7 @@ def _horner(coeffs) -> str:
 ELEMENTWISE = ("gelu", "tanh", "relu", "copy", "clip", "binary")
 
 
-def elementwise_c(op: _Op, k: int, src: str, dst: str, n: int, arrays: list) -> str:
+def elementwise_c(op: RowOp, k: int, src: str, dst: str, n: int, arrays: list) -> str:
     """The C loop of the elementwise op ``op`` (the ``k``-th of the graph) from ``src`` to ``dst`` over ``n``
     entries; a per-entry constant is appended to ``arrays``. GELU and tanh use the scratch row ``lac_t``."""
     if op.kind in ("gelu", "tanh"):
@@ -300,7 +300,7 @@ def float_program(graph: dict, block: int) -> dict:
     return {"arrays": arrays, "body": body, "buffers": buffers, "parameters": params, "multiply_adds": macs}
 
 
-def _padded(op: _Op, block: int) -> int:
+def _padded(op: RowOp, block: int) -> int:
     if op.kind != "dense":
         return 0
     assert op.weight is not None, "a dense op carries its weight"

@@ -35,7 +35,7 @@ import dataclasses
 import numpy as np
 
 from lac.export.c_float import ELEMENTWISE, array_c, elementwise_c
-from lac.export.onnx_graph import CExportError, _Op
+from lac.export.onnx_graph import CExportError, RowOp
 
 CODE_MAX = 127  # activation codes are 0..127: a pair of code x weight products fits an int16
 PAD = 32  # each layer's input width is padded to a multiple of 32 (one AVX2 register of codes)
@@ -83,8 +83,8 @@ def chain(graph: dict) -> tuple[list, list, list]:
     if len(graph["inputs"]) != 1:
         raise CExportError(f"the int8 C actor takes one input; this graph has {graph['inputs']} (export it in float32)")
     prev = graph["inputs"][0]
-    prefix: list[_Op] = []
-    blocks: list[tuple[_Op, list[_Op]]] = []
+    prefix: list[RowOp] = []
+    blocks: list[tuple[RowOp, list[RowOp]]] = []
     for op in graph["ops"]:
         if op.ins != [prev]:
             raise CExportError(
@@ -111,7 +111,7 @@ def chain(graph: dict) -> tuple[list, list, list]:
     return prefix, [*blocks[:-1], (blocks[-1][0], [])], blocks[-1][1]
 
 
-def apply(op: _Op, x: np.ndarray) -> np.ndarray:
+def apply(op: RowOp, x: np.ndarray) -> np.ndarray:
     """The float value of an op (float64), for calibration and the tables."""
     if op.kind == "dense":
         assert op.weight is not None and op.bias is not None, "a dense op carries its weight and bias"
@@ -198,7 +198,7 @@ def plan(graph: dict, calibration: np.ndarray) -> Plan:
     return Plan(prefix, lo32, inv32, layers, suffix, graph["output"])
 
 
-def _float_op32(op: _Op, x: np.ndarray) -> np.ndarray:
+def _float_op32(op: RowOp, x: np.ndarray) -> np.ndarray:
     """An elementwise op in float32, as the C computes it (tanh and GELU exact here: the C's are within 5e-7)."""
     return apply(op, x.astype(np.float64)).astype(np.float32)
 

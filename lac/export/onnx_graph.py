@@ -26,7 +26,7 @@ SUPPORTED_OPS = ("Gemm", "MatMul", "Gelu", "Tanh", "Relu", "Clip", "Add", "Sub",
 
 
 @dataclasses.dataclass
-class _Op:
+class RowOp:
     kind: str  # dense | gelu | tanh | relu | clip | binary | copy | concat
     out: str
     ins: list
@@ -100,7 +100,7 @@ def _row_const(c: np.ndarray, n: int, what: str) -> np.ndarray:
     raise CExportError(f"{what}: a constant of shape {list(c.shape)} does not broadcast over rows of {n}")
 
 
-def _dense(n, consts: dict, width: dict, n_in: int) -> _Op:
+def _dense(n, consts: dict, width: dict, n_in: int) -> RowOp:
     """A Gemm or MatMul node as a dense row operation: its weight (transposed and scaled as the node says) and
     bias, baked in."""
     t, ins, out = n.op_type, list(n.input), n.output[0]
@@ -125,10 +125,10 @@ def _dense(n, consts: dict, width: dict, n_in: int) -> _Op:
     if bias.shape != (n_out,):
         bias = np.full(n_out, bias, np.float32)
     width[out] = n_out
-    return _Op("dense", out, [x], weight=w, bias=bias)
+    return RowOp("dense", out, [x], weight=w, bias=bias)
 
 
-def _convert_node(n, consts: dict, width: dict) -> _Op:
+def _convert_node(n, consts: dict, width: dict) -> RowOp:
     t, ins, out = n.op_type, list(n.input), n.output[0]
     if t not in SUPPORTED_OPS:
         raise CExportError(
@@ -159,20 +159,20 @@ def _convert_node(n, consts: dict, width: dict) -> _Op:
                 f"the C generator converts the tanh approximation (flax's default) only"
             )
         width[out] = row(ins[0])
-        return _Op("gelu", out, [ins[0]])
+        return RowOp("gelu", out, [ins[0]])
     if t in ("Tanh", "Relu", "Identity"):
         width[out] = row(ins[0])
-        return _Op({"Tanh": "tanh", "Relu": "relu", "Identity": "copy"}[t], out, [ins[0]])
+        return RowOp({"Tanh": "tanh", "Relu": "relu", "Identity": "copy"}[t], out, [ins[0]])
     if t == "Clip":
         lo = float(consts[ins[1]]) if len(ins) > 1 and ins[1] else -np.inf
         hi = float(consts[ins[2]]) if len(ins) > 2 and ins[2] else np.inf
         width[out] = row(ins[0])
-        return _Op("clip", out, [ins[0]], lo=lo, hi=hi)
+        return RowOp("clip", out, [ins[0]], lo=lo, hi=hi)
     if t == "Concat":
         if _attr(n, "axis") not in (1, -1):
             raise CExportError(f"Concat node {n.name or out!r} on axis {_attr(n, 'axis')}: rows only (axis 1)")
         width[out] = sum(row(i) for i in ins)
-        return _Op("concat", out, ins)
+        return RowOp("concat", out, ins)
     # binary elementwise: one row operand, one constant
     a, b = ins
     if a in width and b in consts:
@@ -185,7 +185,7 @@ def _convert_node(n, consts: dict, width: dict) -> _Op:
             f"an elementwise {t} of a row and a constant only"
         )
     width[out] = width[x]
-    return _Op(
+    return RowOp(
         "binary",
         out,
         [x],

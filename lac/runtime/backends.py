@@ -74,7 +74,7 @@ class Engine(Protocol):
     def thread_act1(self) -> Callable[..., np.ndarray | None]: ...
 
 
-class _PerThread:
+class PerThread:
     """Batch-1 call paths kept per thread (a binding or an interpreter is never shared between threads).
 
     ``act1(obs)`` returns the action for one float32 or float64 observation of the model's shape (any strides;
@@ -155,7 +155,7 @@ class _PerThread:
         return act1
 
 
-class OnnxBackend(_PerThread):
+class OnnxBackend(PerThread):
     """ONNX Runtime, one thread per session by default.
 
     Batch 1: per thread, an IO binding of preallocated input/output rows, run through the session's
@@ -218,7 +218,7 @@ class OnnxBackend(_PerThread):
     ) -> OnnxBackend:
         """Load a ``.onnx`` file; with ``verify``, its ``lac_sha256`` digest must match its bytes first;
         ``providers``: ONNX Runtime execution providers in order of preference (default: the CPU's)."""
-        model = _read(path)
+        model = read_file(path)
         integrity = "unverified"
         if verify:
             try:
@@ -281,7 +281,7 @@ class OnnxBackend(_PerThread):
         return keep_alive(act1, binding, values, x, y, c, z)  # the OrtValues share these buffers
 
 
-class LiteRTBackend(_PerThread):
+class LiteRTBackend(PerThread):
     """LiteRT (``ai-edge-litert``): interpreters are not thread-safe, so each thread gets its own.
 
     Batch 1: per thread, an interpreter that is never resized, with numpy views of its input and
@@ -341,7 +341,7 @@ class LiteRTBackend(_PerThread):
             raise BackendError(f"{side} is not valid JSON ({e})") from e
         if not isinstance(meta, dict):
             raise BackendError(f"{side} is not a LAC policy description (a JSON object)")
-        model = _read(path)
+        model = read_file(path)
         integrity = "unverified"
         if verify:
             own = json_digest_ok(meta)
@@ -429,7 +429,7 @@ class LiteRTBackend(_PerThread):
         return act1
 
 
-def _read(path: str | os.PathLike[str]) -> bytes:
+def read_file(path: str | os.PathLike[str]) -> bytes:
     try:
         return Path(path).read_bytes()
     except FileNotFoundError as e:

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from lac.runtime import fastcall
-from lac.runtime.backends import Act1, BackendError, _PerThread, _read, sidecar_path
+from lac.runtime.backends import Act1, BackendError, PerThread, read_file, sidecar_path
 from lac.runtime.compilers import (
     BASE_FLAGS,
     cache_dir,
@@ -57,7 +57,7 @@ def verify_pair(c_path: Path, source: bytes) -> tuple[bytes, str]:
             f"export. Re-export it: lac export RUN_DIR --format c"
         ) from None
     h_path = c_path.parent / header_of(source)
-    header = _read(h_path)
+    header = read_file(h_path)
     m = re.search(rb"\n \* Header \S+ sha256: ([0-9a-f]{64}) \*/\n", source)
     if state == "ok" and (m is None or m.group(1).decode() != sha256_bytes(header)):
         raise BackendError(
@@ -83,7 +83,7 @@ def build(
     ``native``: this CPU's SIMD (``-march=native``): the library then runs on this CPU model only.
     """
     c_path = Path(c_path)
-    source = _read(c_path)
+    source = read_file(c_path)
     if verify:
         header, state = verify_pair(c_path, source)
         if state != "ok":
@@ -92,7 +92,7 @@ def build(
                 f"edited after export. Re-export it (lac export RUN_DIR --format c), or load it with verify=False"
             )
     else:
-        header = _read(c_path.parent / header_of(source))
+        header = read_file(c_path.parent / header_of(source))
     timings: dict[str, float] = {}
     if cc is None:
         cc, timings = choose_compiler(source, header, native)
@@ -173,7 +173,7 @@ def _check_library(path: Path) -> dict[str, Any]:
             f"build it here from its .c (lac.load('policy.c')), or elsewhere with "
             f"lac.runtime.native.build(..., native=False) for any CPU of that architecture"
         )
-    digest = sha256_bytes(_read(path))
+    digest = sha256_bytes(read_file(path))
     if record.get("sha256") != digest:
         raise BackendError(
             f"{path} does not match its record {side.name} (sha256 {digest[:12]}... vs "
@@ -189,7 +189,7 @@ def _fastcall_module() -> ModuleType | None:
     return fastcall.binding(cc, compiler_id(cc) if cc else "", cache_dir())
 
 
-class NativeBackend(_PerThread):
+class NativeBackend(PerThread):
     """A compiled C actor behind the backend interface (``run`` for batches, ``act1`` for one observation)."""
 
     name = "native"

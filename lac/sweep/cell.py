@@ -31,12 +31,13 @@ CONFLICT_EXIT = 65  # the run directory holds a run of another configuration (a 
 # ---- the sweep record and a cell's run directory ---------------------------------------------
 
 
-def _with_defaults(cfg: dict) -> dict:
+def with_defaults(cfg: dict) -> dict:
+    """A config dict with every field, the defaults filling those it lacks (an older run's config.json)."""
     defaults = {f.name: f.default for f in dataclasses.fields(Config)}
     return {**{k: (list(v) if isinstance(v, tuple) else v) for k, v in defaults.items()}, **cfg}
 
 
-def _learning(cfg: dict) -> dict:
+def learning_fields(cfg: dict) -> dict:
     """The fields that change what a run learns (a resumed run may change only ``RESUME_SETTINGS``)."""
     return {k: v for k, v in cfg.items() if k not in RESUME_SETTINGS}
 
@@ -48,7 +49,7 @@ def config_conflicts(
     run directory). A cell's unset CAC horizon is resolved by its run when it starts (to its steps then):
     a saved horizon matches it if it equals the cell's steps, or if this sweep started the run (its steps
     raised since), or if the run's start is not recorded in ``history`` (runs from before it was kept)."""
-    want, have = _learning(_with_defaults(cell_config)), _learning(_with_defaults(saved))
+    want, have = learning_fields(with_defaults(cell_config)), learning_fields(with_defaults(saved))
     if want.get("consistency_horizon") is None:
         horizon = have.get("consistency_horizon")
         origin = history[0] if history and history[0].get("from_step") == 0 else None

@@ -47,16 +47,16 @@ from lac.data.names import parse, shard_files
 from lac.sweep.cell import (
     BUSY_EXIT,
     CONFLICT_EXIT,
-    _learning,
-    _with_defaults,
     cell_command,
     cell_conflicts,
     current_step,
+    learning_fields,
     main,
     planned_steps,
     run_state,
     sweep_id,
     thread_env,
+    with_defaults,
 )
 from lac.sweep.spec import Cell, SweepSpecError, expand, read_spec
 
@@ -84,7 +84,7 @@ def prepare(spec_path: str | os.PathLike[str], sweep_dir: str | os.PathLike[str]
             for c in cells
             if c.name in old
             and run_state(sweep_dir / "runs" / c.name, 0) != "new"
-            and _learning(_with_defaults(old[c.name])) != _learning(c.config)
+            and learning_fields(with_defaults(old[c.name])) != learning_fields(c.config)
         ]
         if changed:
             raise SweepSpecError(
