@@ -15,6 +15,7 @@ import numpy as np
 
 import lac
 from lac.core.errors import UserError
+from lac.run.rundir import RunDir
 from lac.runtime.latency import Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner, time_calls
 
 BACKENDS = ("onnxruntime", "tflite", "native", "jax")
@@ -142,7 +143,7 @@ def run_score(source) -> dict:
             "score_from": f"the artifact's own evaluation ({e['episodes']} episode{'s' if e['episodes'] != 1 else ''}, "
             f"seed {e.get('seed')})",
         }
-    summary = source.parent / "summary.json"
+    summary = RunDir(source.parent).summary_file
     if not summary.exists():
         return {}
     s = json.loads(summary.read_text())

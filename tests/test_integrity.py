@@ -15,6 +15,7 @@ import lac
 from lac.data.loading import DatasetError, load_singletask, verify_digests
 from lac.data.names import dataset_files, parse
 from lac.run import checkpoint
+from lac.run.rundir import RunDir
 from lac.run.train import restore
 from lac.runtime import LoadError
 from lac.runtime.backends import sidecar_path
@@ -173,7 +174,7 @@ def test_a_corrupted_latest_checkpoint_is_an_error_naming_the_older_one(tmp_path
     )
     run_dir = tmp_path / "run"
     train(cfg, run_dir=run_dir, log=lambda *_: None)
-    ckpts = checkpoint.list_checkpoints(run_dir / "checkpoints")
+    ckpts = RunDir(run_dir).checkpoints()
     assert [p.name for p in ckpts] == ["ckpt_000000010.msgpack", "ckpt_000000020.msgpack"]
     data = bytearray(ckpts[-1].read_bytes())
     data[len(data) // 2] ^= 0x10
@@ -183,7 +184,7 @@ def test_a_corrupted_latest_checkpoint_is_an_error_naming_the_older_one(tmp_path
     # the user's way out: resume from the older checkpoint by name
     summary = train(run_dir=run_dir, resume=True, steps=30, log=lambda *_: None, checkpoint_file=ckpts[0])
     assert summary["steps"] == 30
-    names = [p.name for p in checkpoint.list_checkpoints(run_dir / "checkpoints")]
+    names = [p.name for p in RunDir(run_dir).checkpoints()]
     assert (
         names[-1] == "ckpt_000000030.msgpack"
         and (run_dir / "checkpoints" / ".ckpt_000000020.msgpack.superseded").exists()

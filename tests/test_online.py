@@ -19,6 +19,7 @@ from lac.run import checkpoint
 from lac.run.errors import OnlineError
 from lac.run.finetune import finetune
 from lac.run.online import MixedSampler, OnlineBuffer
+from lac.run.rundir import RunDir, step_of
 from lac.run.train import restore, train
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
@@ -185,14 +186,14 @@ def test_finetuning_continues_the_run_resumes_exactly_after_a_kill_and_exports(t
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     deadline = time.time() + 180
     while time.time() < deadline and proc.poll() is None:  # a checkpoint well into the online steps
-        done = checkpoint.list_checkpoints(tuned / "checkpoints")
-        if done and checkpoint.step_of(done[-1]) >= 30 + 40:
+        done = RunDir(tuned).checkpoints()
+        if done and step_of(done[-1]) >= 30 + 40:
             break
         time.sleep(0.02)
     assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
-    killed_at = checkpoint.last_step(tuned / "checkpoints")
+    killed_at = RunDir(tuned).last_checkpoint_step()
     assert 30 < killed_at < 30 + online
     summary = train(run_dir=tuned, resume=True, **quiet)
     assert summary["steps"] == 30 + online and summary["online_steps"] == online
@@ -201,7 +202,7 @@ def test_finetuning_continues_the_run_resumes_exactly_after_a_kill_and_exports(t
     assert step_a == step_b == 30 + online
     for x, y in zip(leaves(a), leaves(b)):
         np.testing.assert_array_equal(x, y)
-    extra = checkpoint.load(checkpoint.list_checkpoints(tuned / "checkpoints")[-1], b)[1]
+    extra = checkpoint.load(RunDir(tuned).checkpoints()[-1], b)[1]
     with np.load(tuned / "checkpoints" / extra["online"]["buffer"]["file"]) as d:
         assert int(d["valids"].sum()) == online  # one transition per online step (no episode ended: 500 steps)
     steps = [json.loads(ln)["step"] for ln in (tuned / "metrics.jsonl").read_text().splitlines()]
@@ -225,7 +226,7 @@ def test_a_resume_mid_online_adds_no_evaluation(tmp_path, tiny_data_dir):
     train(cfg, run_dir=tmp_path / "r", **quiet)
     evals = [e["step"] for e in json.loads((tmp_path / "r" / "summary.json").read_text())["evals"]]
     assert evals == [25, 30, 50]  # 30: the offline policy, before its first online step
-    checkpoint.checkpoint_path(tmp_path / "r" / "checkpoints", 50).unlink()  # as if killed after step 40
+    RunDir(tmp_path / "r").checkpoint(50).unlink()  # as if killed after step 40
     summary = train(run_dir=tmp_path / "r", resume=True, **quiet)
     assert [e["step"] for e in summary["evals"]] == evals
 
@@ -235,7 +236,7 @@ def test_an_unfinished_run_and_a_changed_exploration_are_refused(tmp_path, tiny_
 
     quiet = {"log": lambda *_: None}
     train(tiny(tiny_data_dir, steps=20), run_dir=tmp_path / "r", **quiet)
-    checkpoint.checkpoint_path(tmp_path / "r" / "checkpoints", 20).unlink()  # as if killed after step 10
+    RunDir(tmp_path / "r").checkpoint(20).unlink()  # as if killed after step 10
     with pytest.raises(RunDirError, match="finish it first"):
         finetune(tmp_path / "r", 10, **quiet)
     train(tiny(tiny_data_dir, online_steps=20), run_dir=tmp_path / "o", **quiet)  # 30 offline, 20 online
@@ -272,7 +273,7 @@ def finetuned(tmp_path_factory, tiny_data_dir):
 
 
 def final_buffer(run_dir, state):
-    extra = checkpoint.load(checkpoint.list_checkpoints(run_dir / "checkpoints")[-1], state)[1]
+    extra = checkpoint.load(RunDir(run_dir).checkpoints()[-1], state)[1]
     with np.load(run_dir / "checkpoints" / extra["online"]["buffer"]["file"]) as d:
         return {k: d[k] for k in d.files}
 

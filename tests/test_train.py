@@ -14,6 +14,7 @@ import pytest
 from lac.config import make_config
 from lac.run import checkpoint
 from lac.run.errors import DivergenceError, RunDirError
+from lac.run.rundir import RunDir, list_checkpoints
 from lac.run.train import restore, train
 
 ENV = "puzzle-3x3-play-singletask-task1-v0"
@@ -101,7 +102,7 @@ def test_non_finite_loss_stops_with_the_step_and_keeps_the_last_good_checkpoint(
     with pytest.raises(DivergenceError, match="non-finite loss at step 27") as e:
         train(tiny_cfg(tiny_data_dir, checkpoint_every=10, log_every=5), run_dir=tmp_path / "nan", log=lambda *_: None)
     assert "ckpt_000000020" in str(e.value)
-    ckpts = checkpoint.list_checkpoints(tmp_path / "nan" / "checkpoints")
+    ckpts = RunDir(tmp_path / "nan").checkpoints()
     assert [p.name for p in ckpts][-1] == "ckpt_000000020.msgpack"
     _, state, step, _ = restore(tmp_path / "nan", make_env=False)
     assert step == 20 and all(np.isfinite(x).all() for x in leaves(state))
@@ -142,7 +143,7 @@ def test_kill_9_at_any_moment_leaves_a_loadable_checkpoint(tmp_path, tiny_data_d
             cmd_now = cmd
         proc = subprocess.Popen(cmd_now, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
         deadline = time.time() + 120
-        while time.time() < deadline and len(checkpoint.list_checkpoints(run_dir / "checkpoints")) < 2:
+        while time.time() < deadline and len(RunDir(run_dir).checkpoints()) < 2:
             time.sleep(0.05)
         time.sleep(rng.uniform(0.0, 0.5))
         os.killpg(proc.pid, signal.SIGKILL)
@@ -150,7 +151,7 @@ def test_kill_9_at_any_moment_leaves_a_loadable_checkpoint(tmp_path, tiny_data_d
         _, state, step, _ = restore(run_dir, make_env=False)
         assert step >= 1 and all(np.isfinite(x).all() for x in leaves(state))
         # old ones are pruned (a kill between a write and its pruning may leave keep + 1)
-        assert len(checkpoint.list_checkpoints(run_dir / "checkpoints")) <= 3 + 1
+        assert len(RunDir(run_dir).checkpoints()) <= 3 + 1
 
 
 def test_end_to_end_train_eval_checkpoint_resume_and_eval_from_run_dir(tmp_path, tiny_data_dir):
@@ -201,7 +202,7 @@ def test_end_to_end_train_eval_checkpoint_resume_and_eval_from_run_dir(tmp_path,
 def test_resume_with_only_unreadable_checkpoints_is_an_error_not_a_restart(tmp_path, tiny_data_dir):
     run_dir = tmp_path / "broken"
     train(tiny_cfg(tiny_data_dir, steps=20, checkpoint_every=10), run_dir=run_dir, log=lambda *_: None)
-    for p in checkpoint.list_checkpoints(run_dir / "checkpoints"):
+    for p in RunDir(run_dir).checkpoints():
         p.write_bytes(p.read_bytes()[:100])
     before = (run_dir / "metrics.jsonl").read_text()
     with pytest.raises(checkpoint.CheckpointError, match="truncated or corrupted"):
@@ -220,7 +221,7 @@ def test_pruning_never_removes_the_checkpoint_just_written(tmp_path, tiny_data_d
         checkpoint.save(d, state, step, {}, keep=3)
     p = checkpoint.save(d, state, 10, {}, keep=3)  # an older step among newer files
     assert p.exists()
-    assert [q.name for q in checkpoint.list_checkpoints(d)][-1] == "ckpt_000000100.msgpack"
+    assert [q.name for q in list_checkpoints(d)][-1] == "ckpt_000000100.msgpack"
 
 
 def test_resume_refuses_a_dataset_that_changed_the_support(tmp_path, tiny_data_dir):
@@ -285,7 +286,7 @@ def test_cli_resume_takes_bookkeeping_options_and_refuses_learning_ones(tmp_path
     )
     cfg = json.loads((run_dir / "config.json").read_text())
     assert (cfg["steps"], cfg["checkpoint_every"], cfg["keep_checkpoints"]) == (40, 5, 10)
-    assert len(checkpoint.list_checkpoints(run_dir / "checkpoints")) >= 5  # 25, 30, 35, 40 besides the old
+    assert len(RunDir(run_dir).checkpoints()) >= 5  # 25, 30, 35, 40 besides the old
 
 
 @pytest.mark.parametrize(
@@ -411,7 +412,7 @@ def test_a_train_killed_before_its_first_checkpoint_starts_again_to_the_same_sta
     kill_at = str(Path(__file__).with_name("kill_at.py"))
     r = subprocess.run([sys.executable, kill_at, *hook, "1", "", *cli], capture_output=True, text=True, timeout=300)
     assert r.returncode == -signal.SIGKILL, r.stderr[-2000:]
-    assert checkpoint.last_step(out / "checkpoints") is None
+    assert RunDir(out).last_checkpoint_step() is None
     from lac.cli.main import main
 
     if where == "building the run":
@@ -438,7 +439,7 @@ def test_log_to_tensorboard_writes_the_runs_metrics_and_evaluations_at_their_ste
     run = tmp_path / "tb"
     cfg = tiny_cfg(tiny_data_dir, steps=40, log_to="tensorboard", eval_episodes=1, eval_every=20)
     train(cfg, run_dir=run, log=lambda *_: None)
-    checkpoint.checkpoint_path(run / "checkpoints", 40).unlink()  # as if killed after step 20: 40 again
+    RunDir(run).checkpoint(40).unlink()  # as if killed after step 20: 40 again
     train(run_dir=run, resume=True, log=lambda *_: None)
     acc = EventAccumulator(str(run / "tensorboard"), size_guidance={"scalars": 0})
     acc.Reload()
@@ -499,7 +500,7 @@ def test_log_to_wandb_offline_writes_the_runs_metrics_and_evaluations_and_a_resu
     monkeypatch.setenv("WANDB_SILENT", "true")
     run = tmp_path / "wb"
     train(tiny_cfg(tiny_data_dir, steps=40, log_to="wandb", eval_episodes=1, eval_every=20), run_dir=run, log=print)
-    checkpoint.checkpoint_path(run / "checkpoints", 40).unlink()  # as if killed after step 20: 30 and 40 again
+    RunDir(run).checkpoint(40).unlink()  # as if killed after step 20: 30 and 40 again
     train(run_dir=run, resume=True, log=print)
     run_id = (run / "wandb" / "run_id").read_text().strip()
     files = sorted((run / "wandb").glob("offline-run-*/run-*.wandb"))

@@ -23,6 +23,8 @@ import tomllib
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(1, str(REPO))  # lac's run-directory layout (lac.run.rundir: standard library only), from this tree
+from lac.run.rundir import RunDir  # noqa: E402
 
 
 def order_lines(order: Path) -> list[tuple[str, str, str]]:
@@ -41,26 +43,19 @@ def short_name(cell: str) -> str:
 
 
 def planned_steps(run: Path) -> int | None:
-    try:
-        cfg = json.loads((run / "config.json").read_text())
-    except (OSError, ValueError):
-        return None
-    return int(cfg["steps"]) + int(cfg.get("online_steps") or 0)
+    return RunDir(run).planned_steps()
 
 
 def finished(run: Path) -> bool:
-    total = planned_steps(run)
-    try:
-        return total is not None and json.loads((run / "summary.json").read_text()).get("steps") == total
-    except (OSError, ValueError):
-        return False
+    """The run's summary is at all its planned steps (offline and online), as the sweep decides it."""
+    return RunDir(run).finished()
 
 
 def zoo_due(run: Path, spec_toml: Path, zoo: Path) -> bool:
     """Whether ``harvest.sh --zoo`` cards a finished run: a preset as it is (not an ablation), trained offline, the
     seed the spec's ``[zoo_seed]`` names for it (default 0), whose entry is missing or was carded from fewer steps
     (e.g. from the 40K checkpoint of a 100K run, or from another seed's)."""
-    cfg = json.loads((run / "config.json").read_text())
+    cfg = json.loads(RunDir(run).config_file.read_text())
     preset, seed = cfg["preset"], int(cfg["seed"])
     if short_name(run.name) != f"{preset}-s{seed}" or int(cfg.get("online_steps") or 0) > 0:
         return False
@@ -72,20 +67,6 @@ def zoo_due(run: Path, spec_toml: Path, zoo: Path) -> bool:
         return False
     card = zoo / task.group(1) / preset / "card.json"
     return not card.exists() or int(json.loads(card.read_text())["training_step"]) < int(cfg["steps"])
-
-
-def last_step(run: Path) -> int:
-    """The last logged step of a run directory (0 when it has none)."""
-    try:
-        lines = (run / "metrics.jsonl").read_text().splitlines()
-    except OSError:
-        return 0
-    for line in reversed(lines):
-        try:
-            return int(json.loads(line)["step"])
-        except (ValueError, KeyError):
-            continue  # a line cut by a kill
-    return 0
 
 
 def held(run: Path) -> bool:
@@ -112,7 +93,7 @@ def cell_state(spec: str, prefix: str, cell: str, root: Path, repo: Path) -> tup
     if not run.is_dir():
         return "queued", ""
     total = planned_steps(run)
-    progress = f"{last_step(run)}/{total if total is not None else '?'}"
+    progress = f"{RunDir(run).logged_step()}/{total if total is not None else '?'}"
     if finished(run):
         return "finished, not harvested", progress
     return ("running" if held(run) else "started"), progress

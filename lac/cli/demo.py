@@ -12,6 +12,8 @@ import json
 import time
 from pathlib import Path
 
+from lac.run.rundir import RunDir  # (standard library only: --help stays fast)
+
 ENV = "puzzle-3x3-play-singletask-task1-v0"
 
 
@@ -63,10 +65,10 @@ def run_demo(
     files = {
         "dataset": [str(train_file), str(val_file)],
         "run directory": str(run_dir),
-        "checkpoints": str(run_dir / "checkpoints"),
-        "metrics": str(run_dir / "metrics.csv"),
-        "evaluations": str(run_dir / "eval.jsonl"),
-        "learning curve": str(run_dir / "learning_curve.png"),
+        "checkpoints": str(RunDir(run_dir).checkpoints_dir),
+        "metrics": str(RunDir(run_dir).metrics_csv),
+        "evaluations": str(RunDir(run_dir).eval_file),
+        "learning curve": str(RunDir(run_dir).curve_file),
         "ONNX policy": str(onnx_path),
         "latency results": latency_files,
     }
@@ -96,7 +98,7 @@ def _train(data_dir: Path, run_dir: Path, steps: int, eval_episodes: int, seed: 
         checkpoint_every=max(1, steps // 3),
         seed=seed,
     )
-    resume = (run_dir / "config.json").exists()
+    resume = RunDir(run_dir).is_run()
     summary = train(cfg if not resume else None, run_dir=run_dir, resume=resume, steps=steps)
     return summary["evals"][-1] if summary["evals"] else None
 

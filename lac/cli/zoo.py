@@ -12,6 +12,7 @@ import numpy as np
 
 from lac.core.atomic import fsync_dir
 from lac.core.errors import UserError
+from lac.run.rundir import RunDir
 
 ZOO_HELP = "the zoo folder (default $LAC_ZOO_DIR or the package's lac/runtime/zoo_entries)"
 
@@ -156,7 +157,7 @@ def add_entry(
     fresh = fresh_evaluation(onnx, env_id, episodes)
     obs = np.zeros(policy.observation_space.shape, np.float32)
     timed = summarize(time_calls(lambda: policy.act(obs), Protocol(warmup=100, iters=iters)))
-    run_meta = json.loads((run_dir / "metadata.json").read_text())
+    run_meta = json.loads(RunDir(run_dir).metadata_file.read_text())
     shutil.copyfile(onnx, stage / "policy.onnx")
     card = {
         "name": name,
@@ -216,7 +217,7 @@ def run_evaluation(run_dir: Path, step: int | None) -> dict | None:
     where the run evaluated at no such step."""
     from lac.run.records import read_jsonl
 
-    rec = next((e for e in read_jsonl(Path(run_dir) / "eval.jsonl") if e.get("step") == step), None)
+    rec = next((e for e in read_jsonl(RunDir(run_dir).eval_file) if e.get("step") == step), None)
     if rec is None:
         return None
     source = f"{Path(run_dir).name}/eval.jsonl"
@@ -400,9 +401,7 @@ def reproduce_card(cfg, run_dir: Path, training_step: int | None) -> str:
 
 def _last_step(run_dir: Path) -> int | None:
     """The step of the run's newest checkpoint (None without one)."""
-    from lac.run.checkpoint import last_step
-
-    return last_step(run_dir / "checkpoints")
+    return RunDir(run_dir).last_checkpoint_step()
 
 
 def _dataset_record(cfg, run_meta: dict) -> dict:

@@ -25,6 +25,7 @@ from lac.export.gate import (
     success_gate,
 )
 from lac.export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
+from lac.run.rundir import RunDir
 from lac.runtime.backends import CHECK_NAME, NOISE_NAME, LiteRTBackend, sidecar_path
 from lac.runtime.integrity import seal_json, seal_onnx, sha256_bytes
 
@@ -224,7 +225,7 @@ def restore_actor(
     run, state, step, ckpt_path = restore(run_dir, checkpoint_file, make_env=False, inference=inference)
     obs_dim, act_dim = run.agent.obs_dim, run.agent.act_dim
     # The spaces were recorded at training time (restore() builds no env).
-    trained = json.loads((run_dir / "metadata.json").read_text())
+    trained = json.loads(RunDir(run_dir).metadata_file.read_text())
     act_space = _space(trained.get("action_space"), act_dim)
     obs_space = _space(trained.get("observation_space"), obs_dim)
     if not (np.all(np.isfinite(act_space["low"])) and np.all(np.isfinite(act_space["high"]))):

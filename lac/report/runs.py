@@ -10,6 +10,7 @@ from lac.config import RESUME_SETTINGS, Config, ConfigError, make_config, resolv
 from lac.core.errors import UserError
 from lac.run.build import load_config
 from lac.run.records import final_score, read_jsonl
+from lac.run.rundir import RunDir
 from lac.sweep.cell import cell_conflicts, sweep_id
 
 
@@ -104,15 +105,15 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
     rows = []
     for d in run_dirs:
         d = Path(d)
-        started = str(d) not in planned or (d / "config.json").exists()
+        started = str(d) not in planned or RunDir(d).is_run()
         cfg = _recorded_config(d) if started else planned[str(d)]
         conflicts = []
         if started and str(d) in planned:  # what the sweep resumes it with (as lac.sweep.cell.run_cell does)
             conflicts = cell_conflicts(d, json.loads(planned[str(d)].to_json()), sweep_id(d.parent.parent))
             cfg = dataclasses.replace(cfg, **{k: getattr(planned[str(d)], k) for k in RESUME_SETTINGS})
-        evals = read_jsonl(d / "eval.jsonl")
-        metrics = read_jsonl(d / "metrics.jsonl")
-        meta = json.loads((d / "metadata.json").read_text()) if (d / "metadata.json").exists() else {}
+        evals = read_jsonl(RunDir(d).eval_file)
+        metrics = read_jsonl(RunDir(d).metrics_file)
+        meta = RunDir(d).metadata()
         by_step = {e["step"]: e for e in evals}
         row = {
             "run": d.name,
@@ -173,8 +174,8 @@ def _steps_done(run_dir: Path, cfg: Config, metrics: list[dict], evals: list[dic
     step, total = (metrics[-1]["step"] if metrics else 0), cfg.total_steps
     if step < total:
         return step
-    summary = run_dir / "summary.json"
-    if summary.exists() and json.loads(summary.read_text()).get("steps", 0) >= total:
+    summary = RunDir(run_dir).summary()
+    if summary is not None and summary.get("steps", 0) >= total:
         return step
     return min(total - 1, evals[-1]["step"] if evals else 0)
 

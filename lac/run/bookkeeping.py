@@ -23,6 +23,7 @@ from lac.run import checkpoint, online
 from lac.run.build import Run
 from lac.run.errors import DivergenceError, OnlineError, RunDirError
 from lac.run.records import final_return, final_score, plot_curves, truncate_jsonl
+from lac.run.rundir import RunDir, list_checkpoints
 from lac.run.tracking import Trackers
 
 
@@ -49,7 +50,8 @@ class Bookkeeping:
 
     def __init__(self, run: Run, run_dir: Path, sampler: NStepSampler, log) -> None:
         self.run, self.cfg, self.run_dir, self.sampler, self.log = run, run.cfg, run_dir, sampler, log
-        self.ckpt_dir = run_dir / "checkpoints"
+        self.dir = RunDir(run_dir)  # its files' names
+        self.ckpt_dir = self.dir.checkpoints_dir
         self.evals: list[dict] = []
         self.wall_before = 0.0
         self.host_policy = run.agent.host_policy()
@@ -95,10 +97,10 @@ class Bookkeeping:
             self.log(f"resuming {self.run_dir} from {path.name} (step {start})")
         else:
             self.log(f"no checkpoint in {self.ckpt_dir}: starting {self.run_dir} from step 0")
-        truncate_jsonl(self.run_dir / "metrics.jsonl", start)
+        truncate_jsonl(self.dir.metrics_file, start)
         # the evaluations are the checkpoint's: one made at its step after it was written (the offline policy's,
         # before the first online step) is made again, and must not be there twice
-        atomic_write_text(self.run_dir / "eval.jsonl", "".join(json.dumps(e) + "\n" for e in self.evals))
+        atomic_write_text(self.dir.eval_file, "".join(json.dumps(e) + "\n" for e in self.evals))
         return state, start
 
     def record_start(self, before: dict, start: int) -> None:
@@ -116,8 +118,8 @@ class Bookkeeping:
         if "finetuned_from" in before:  # (lac finetune): the offline run it continues
             run.metadata["finetuned_from"] = before["finetuned_from"]
         self.trackers = Trackers(cfg.log_to, self.run_dir, start, dataclasses.asdict(cfg), self.log)
-        atomic_write_text(self.run_dir / "config.json", cfg.to_json() + "\n")
-        atomic_write_text(self.run_dir / "metadata.json", json.dumps(run.metadata, indent=2) + "\n")
+        atomic_write_text(self.dir.config_file, cfg.to_json() + "\n")
+        atomic_write_text(self.dir.metadata_file, json.dumps(run.metadata, indent=2) + "\n")
         counts = run.metadata["param_counts"]
         self.log(
             f"run {self.run_dir}: critic {counts['critic']:,} params ({cfg.critic}, {cfg.critic_loss}, "
@@ -148,7 +150,7 @@ class Bookkeeping:
             "wall_seconds": self.wall_before + now - self.t0,
         }
         self.t_log, self.s_log = now, step
-        with open(self.run_dir / "metrics.jsonl", "a") as f:
+        with open(self.dir.metrics_file, "a") as f:
             f.write(json.dumps(rec) + "\n")
         self.trackers.metrics(step, rec)
         if bar is not None:
@@ -171,7 +173,7 @@ class Bookkeeping:
         res = evaluate(lambda o: to_env_action(act(o), low, high), envs, self.eval_episodes, seed=seed, envs=n)
         rec = {"step": step, **res}
         self.evals.append(rec)
-        with open(self.run_dir / "eval.jsonl", "a") as f:
+        with open(self.dir.eval_file, "a") as f:
             f.write(json.dumps(rec) + "\n")
         self.trackers.evaluation(step, rec)
         plot_curves(self.run_dir)
@@ -187,7 +189,7 @@ class Bookkeeping:
         bad = int(state.first_bad_step)
         if bad >= 0:
             self.saver.wait()
-            last = checkpoint.list_checkpoints(self.ckpt_dir)
+            last = self.dir.checkpoints()
             where = f"the last good checkpoint is {last[-1]}" if last else "no checkpoint was written yet"
             agent = self.run.agent
             raise DivergenceError(
@@ -218,7 +220,7 @@ class Bookkeeping:
         if self.online is None and self.online_saved is not None:  # a finished run resumed: its online record
             self.online_phase()
         self.saver.wait()
-        if start >= cfg.total_steps and not checkpoint.list_checkpoints(self.ckpt_dir):
+        if start >= cfg.total_steps and not self.dir.checkpoints():
             self.save(state, start, self.wall_before)
             self.saver.wait()
         summary = {
@@ -235,7 +237,7 @@ class Bookkeeping:
             "param_counts": self.run.metadata["param_counts"],
             "wall_seconds": self.wall_before + time.time() - self.t0,
         }
-        atomic_write_text(self.run_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+        atomic_write_text(self.dir.summary_file, json.dumps(summary, indent=2) + "\n")
         plot_curves(self.run_dir)
         self.trackers.close()
         return summary
@@ -246,7 +248,7 @@ def _from_checkpoint(path: Path, ckpt_dir: Path, template):
     if path.resolve().parent != ckpt_dir.resolve():
         raise RunDirError(f"{path} is not a checkpoint of this run (its checkpoints are in {ckpt_dir})")
     state, extra, step = checkpoint.load(path, template)
-    for later in checkpoint.list_checkpoints(ckpt_dir):
+    for later in list_checkpoints(ckpt_dir):
         if later.name > path.name:
             later.rename(later.with_name(f".{later.name}.superseded"))
     return state, extra, step, path

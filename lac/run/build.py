@@ -18,8 +18,8 @@ from lac.data.loading import dataset_record, load_singletask
 from lac.data.names import parse
 from lac.data.trajectories import box_dict
 from lac.data.user_data import load_own, own_env
-from lac.run import checkpoint
 from lac.run.errors import RunDirError
+from lac.run.rundir import RunDir
 
 
 def default_run_dir(cfg: Config) -> Path:
@@ -83,7 +83,7 @@ class Run:
 
 def load_config(run_dir: Path) -> Config:
     """A run directory's saved config (``config.json``), as it was written."""
-    path = Path(run_dir) / "config.json"
+    path = RunDir(run_dir).config_file
     if not path.exists():
         raise RunDirError(f"{run_dir} is not a run directory (no config.json)")
     return Config.from_dict(json.loads(path.read_text()))
@@ -108,7 +108,7 @@ def open_run(
     settings = {**(settings or {}), **{k: v for k, v in (("steps", steps), ("progress", progress)) if v is not None}}
     cfg = resumed_config(cfg, Path(run_dir) if resume and run_dir is not None else None, settings)
     run_dir = Path(run_dir) if run_dir is not None else default_run_dir(cfg)
-    if not resume and (run_dir / "config.json").exists():
+    if not resume and RunDir(run_dir).is_run():
         raise RunDirError(
             f"{run_dir} already holds a run; continue it with --resume {run_dir} or pick another --run-dir"
         )
@@ -135,7 +135,7 @@ def resumed_config(cfg: Config, run_dir: Path | None, settings: dict) -> Config:
 def check_online_settings(cfg: Config, run_dir: str | Path, settings: dict) -> None:
     """Once a run's online steps have begun, its exploration, buffer and sampling are fixed, and its offline steps
     can no longer grow."""
-    done = checkpoint.last_step(Path(run_dir) / "checkpoints")
+    done = RunDir(run_dir).last_checkpoint_step()
     if done is None or done <= cfg.steps:
         return
     changed = sorted(k for k in (*ONLINE_SETTINGS[1:], "steps") if k in settings and settings[k] != getattr(cfg, k))
@@ -163,9 +163,9 @@ def make_sampler(run: Run) -> NStepSampler:
 
 def previous_metadata(run_dir: Path, run: Run) -> dict:
     """A resumed run's recorded metadata ({} if none); refused when the dataset now gives another support."""
-    if not (run_dir / "metadata.json").exists():
+    if not RunDir(run_dir).metadata_file.exists():
         return {}
-    before = json.loads((run_dir / "metadata.json").read_text())
+    before = json.loads(RunDir(run_dir).metadata_file.read_text())
     if before.get("support") != run.metadata["support"] or before.get("reward_scale") != run.metadata["reward_scale"]:
         raise RunDirError(
             f"{run_dir} was trained with support {before.get('support')} and reward scale "

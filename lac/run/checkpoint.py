@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 import threading
 import warnings
 from pathlib import Path
@@ -24,8 +23,8 @@ from flax import serialization
 
 from lac.core.atomic import atomic_write_bytes
 from lac.core.errors import UserError
+from lac.run.rundir import CHECKPOINT_NAME, checkpoint_name, list_checkpoints, step_of
 
-_NAME = re.compile(r"^ckpt_(\d{9})\.msgpack$")
 ENVELOPE_FORMAT, ENVELOPE_VERSION = "lac-checkpoint", 2
 
 
@@ -34,7 +33,8 @@ class CheckpointError(UserError):
 
 
 def checkpoint_path(ckpt_dir: Path, step: int) -> Path:
-    return Path(ckpt_dir) / f"ckpt_{step:09d}.msgpack"
+    """The checkpoint of ``step`` in ``ckpt_dir`` (named as lac.run.rundir names checkpoints)."""
+    return Path(ckpt_dir) / checkpoint_name(step)
 
 
 def save(ckpt_dir: Path, state, step: int, extra: dict, keep: int = 3) -> Path:
@@ -96,24 +96,6 @@ def _write(ckpt_dir: Path, host_state, step: int, extra: dict, keep: int) -> Pat
     return path
 
 
-def step_of(path: Path) -> int:
-    """The training step a checkpoint file is named for (``ckpt_000001000.msgpack`` -> 1000)."""
-    return int(_NAME.match(Path(path).name).group(1))
-
-
-def last_step(ckpt_dir: Path) -> int | None:
-    """The step of the newest checkpoint in ``ckpt_dir`` (None when it has none)."""
-    found = list_checkpoints(ckpt_dir)
-    return step_of(found[-1]) if found else None
-
-
-def list_checkpoints(ckpt_dir: Path) -> list[Path]:
-    ckpt_dir = Path(ckpt_dir)
-    if not ckpt_dir.is_dir():
-        return []
-    return sorted(p for p in ckpt_dir.iterdir() if _NAME.match(p.name))
-
-
 def seal(payload: bytes) -> bytes:
     """The envelope: the payload and its sha256."""
     return serialization.msgpack_serialize(
@@ -164,7 +146,7 @@ def _unseal(path: Path, data: bytes) -> bytes:
 def _older_hint(path: Path) -> str:
     older = (
         [p for p in list_checkpoints(Path(path).parent) if step_of(p) < step_of(path)]
-        if _NAME.match(Path(path).name)
+        if CHECKPOINT_NAME.match(Path(path).name)
         else []
     )
     if older:

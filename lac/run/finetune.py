@@ -14,9 +14,8 @@ from lac.config import Config
 from lac.core.atomic import atomic_write_text, fsync_dir
 from lac.run import checkpoint
 from lac.run.build import load_config, resumed_config
-from lac.run.checkpoint import step_of
 from lac.run.errors import OnlineError, RunDirError
-from lac.run.online import buffer_path
+from lac.run.rundir import RunDir, step_of
 from lac.run.train import train
 from lac.runtime.zoo import resolve as zoo_resolve
 
@@ -37,21 +36,21 @@ def finetune(
     cfg = load_config(src)
     if online_steps < 1:
         raise OnlineError("--online-steps must be >= 1")
-    found = checkpoint.list_checkpoints(src / "checkpoints")
-    last = checkpoint.step_of(found[-1]) if found else 0
+    found = RunDir(src).checkpoints()
+    last = step_of(found[-1]) if found else 0
     if last < cfg.total_steps:
         raise RunDirError(
             f"{src} has trained {last} of its {cfg.total_steps} steps: finish it first (lac train --resume {src})"
         )
     out = Path(out_dir) if out_dir is not None else src.parent / f"{src.name}-online{online_steps}"
-    if (out / "config.json").exists():
+    if RunDir(out).is_run():
         raise RunDirError(f"{out} already holds a run; continue it with lac train --resume {out}")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise RunDirError(
             f"{out} exists and is not a run directory (no config.json): remove it or pick another --run-dir"
         )
     plan = resumed_config(cfg, src, {**(settings or {}), "online_steps": cfg.online_steps + online_steps}).validate()
-    meta = json.loads((src / "metadata.json").read_text()) if (src / "metadata.json").exists() else {}
+    meta = RunDir(src).metadata()
     meta["finetuned_from"] = {
         "run_dir": str(src.resolve()),
         "checkpoint": found[-1].name,
@@ -70,16 +69,17 @@ def _stage(src: Path, out: Path, ckpt: Path, plan: Config, meta: dict) -> None:
     staging = out.parent / f".{out.name}.staging"
     if staging.exists():
         shutil.rmtree(staging)
-    (staging / "checkpoints").mkdir(parents=True)
-    for name in ("metrics.jsonl", "eval.jsonl"):
-        if (src / name).exists():
-            shutil.copyfile(src / name, staging / name)
-    shutil.copyfile(ckpt, staging / "checkpoints" / ckpt.name)
-    buffer = buffer_path(src / "checkpoints", step_of(ckpt))
+    old, new = RunDir(src), RunDir(staging)
+    new.checkpoints_dir.mkdir(parents=True)
+    for a, b in ((old.metrics_file, new.metrics_file), (old.eval_file, new.eval_file)):
+        if a.exists():
+            shutil.copyfile(a, b)
+    shutil.copyfile(ckpt, new.checkpoints_dir / ckpt.name)
+    buffer = old.buffer(step_of(ckpt))
     if buffer.exists():  # a run fine-tuned before: its buffer goes on
-        shutil.copyfile(buffer, staging / "checkpoints" / buffer.name)
-    atomic_write_text(staging / "metadata.json", json.dumps(meta, indent=2) + "\n")
-    atomic_write_text(staging / "config.json", plan.to_json() + "\n")
+        shutil.copyfile(buffer, new.checkpoints_dir / buffer.name)
+    atomic_write_text(new.metadata_file, json.dumps(meta, indent=2) + "\n")
+    atomic_write_text(new.config_file, plan.to_json() + "\n")
     os.replace(staging, out)  # (onto nothing, or onto an empty directory)
     fsync_dir(out.parent)
 

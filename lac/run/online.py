@@ -24,8 +24,9 @@ import numpy as np
 from lac.core.atomic import atomic_savez
 from lac.data.dataset import NStepSampler
 from lac.data.user_data import to_env_action
-from lac.run.checkpoint import CheckpointError, list_checkpoints, step_of
+from lac.run.checkpoint import CheckpointError
 from lac.run.errors import OnlineError
+from lac.run.rundir import BUFFER_GLOB, buffer_name, list_checkpoints, step_of
 
 _ARRAYS = ("observations", "actions", "rewards", "masks", "valids", "ends")
 
@@ -260,8 +261,8 @@ class OnlineCollector:
 
 
 def buffer_path(ckpt_dir: Path, step: int) -> Path:
-    """Where the online buffer of the checkpoint at ``step`` lives (beside it)."""
-    return Path(ckpt_dir) / f"online_{step:09d}.npz"
+    """Where the online buffer of the checkpoint at ``step`` lives (beside it, named as lac.run.rundir names it)."""
+    return Path(ckpt_dir) / buffer_name(step)
 
 
 def save_buffer(ckpt_dir: Path, step: int, buffer: OnlineBuffer) -> dict:
@@ -289,6 +290,6 @@ def prune_buffers(ckpt_dir: Path) -> None:
     """Remove the buffer files whose checkpoint is gone."""
     ckpt_dir = Path(ckpt_dir)
     kept = {buffer_path(ckpt_dir, step_of(c)).name for c in list_checkpoints(ckpt_dir)}
-    for p in ckpt_dir.glob("online_*.npz"):
+    for p in ckpt_dir.glob(BUFFER_GLOB):
         if p.name not in kept:
             p.unlink(missing_ok=True)

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from lac.core.atomic import atomic_write, atomic_write_text
+from lac.run.rundir import RunDir
 
 
 def read_jsonl(path: Path) -> list[dict]:
@@ -53,8 +54,8 @@ def write_csv(jsonl: Path, csv_path: Path) -> None:
 def plot_curves(run_dir: Path) -> Path | None:
     """learning_curve.png: success rate and critic loss against gradient steps."""
     run_dir = Path(run_dir)
-    evals = read_jsonl(run_dir / "eval.jsonl")
-    metrics = read_jsonl(run_dir / "metrics.jsonl")
+    evals = read_jsonl(RunDir(run_dir).eval_file)
+    metrics = read_jsonl(RunDir(run_dir).metrics_file)
     if not evals and not metrics:
         return None
     import matplotlib  # (the train extra)
@@ -75,7 +76,7 @@ def plot_curves(run_dir: Path) -> Path | None:
     axes[1].set(xlabel="gradient steps", ylabel="critic loss", title="training")
     fig.suptitle(run_dir.name, fontsize=9)
     fig.tight_layout()
-    out = run_dir / "learning_curve.png"
+    out = RunDir(run_dir).curve_file
     tmp = run_dir / ".learning_curve.tmp.png"
     fig.savefig(tmp, dpi=100)
     plt.close(fig)

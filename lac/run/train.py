@@ -19,6 +19,7 @@ from lac.run.bookkeeping import Bookkeeping
 from lac.run.build import Run, load_config, make_sampler, open_run, previous_metadata
 from lac.run.errors import RunDirError
 from lac.run.records import write_csv
+from lac.run.rundir import RunDir
 
 
 def steps_to_boundary(step: int, total: int, most: int, intervals: tuple[int, ...]) -> int:
@@ -162,7 +163,7 @@ def run_loop(lanes: Lanes, state, start: int):
         if bar is not None:
             bar.close()
         for book in lanes.books:
-            write_csv(book.run_dir / "metrics.jsonl", book.run_dir / "metrics.csv")
+            write_csv(book.dir.metrics_file, book.dir.metrics_csv)
             book.trackers.flush()  # (closed by book.finish; flushed here when training stopped)
             book.saver.wait()  # (also when training stopped: the last checkpoint reaches the disk)
     return state
@@ -228,7 +229,7 @@ def restore(
         state, _, step = checkpoint.load(Path(checkpoint_file), template)
         path = Path(checkpoint_file)
     else:
-        found = checkpoint.latest(run_dir / "checkpoints", template)
+        found = checkpoint.latest(RunDir(run_dir).checkpoints_dir, template)
         if found is None:
             raise RunDirError(f"{run_dir} has no loadable checkpoint in {run_dir / 'checkpoints'}")
         state, _, step, path = found

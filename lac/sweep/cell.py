@@ -22,6 +22,7 @@ from pathlib import Path
 from lac.config import RESUME_SETTINGS, Config
 from lac.core.errors import UserError
 from lac.core.procs import die_with_parent
+from lac.run.rundir import RunDir
 from lac.sweep.spec import Cell
 
 BUSY_EXIT = 75  # the run directory is being trained by another process
@@ -66,11 +67,11 @@ def config_conflicts(
 
 def cell_conflicts(run_dir: Path, cell_config: dict, sweep_id: str | None) -> list[str]:
     """``config_conflicts`` of the run in ``run_dir`` (finished or not) against its cell; [] if none started."""
-    if not (run_dir / "config.json").exists():
+    run = RunDir(run_dir)
+    if not run.is_run():
         return []
-    meta = run_dir / "metadata.json"
-    history = json.loads(meta.read_text()).get("history") if meta.exists() else None
-    return config_conflicts(cell_config, json.loads((run_dir / "config.json").read_text()), history, sweep_id)
+    history = run.metadata().get("history")
+    return config_conflicts(cell_config, json.loads(run.config_file.read_text()), history, sweep_id)
 
 
 def read_record(sweep_dir: str | os.PathLike[str]) -> dict:
@@ -101,35 +102,15 @@ def planned_steps(config: dict) -> int:
 
 def run_state(run_dir: Path, steps: int) -> str:
     """``done`` (summary at the planned steps), ``partial`` (started) or ``new``."""
-    summary = run_dir / "summary.json"
-    if summary.exists():
-        try:
-            if json.loads(summary.read_text()).get("steps") == steps:
-                return "done"
-        except ValueError:
-            pass
-    return "partial" if (run_dir / "config.json").exists() else "new"
+    run = RunDir(run_dir)
+    if run.finished(steps):
+        return "done"
+    return "partial" if run.is_run() else "new"
 
 
 def current_step(run_dir: Path) -> int:
     """The run's last logged step (0 if none), read from the tail of metrics.jsonl."""
-    path = run_dir / "metrics.jsonl"
-    try:
-        with open(path, "rb") as f:
-            f.seek(0, os.SEEK_END)
-            f.seek(max(0, f.tell() - 4096))
-            lines = f.read().decode(errors="replace").splitlines()
-    except OSError:
-        return 0
-    for line in reversed(lines):
-        try:
-            return int(json.loads(line)["step"])
-        except (ValueError, KeyError, TypeError):
-            continue
-    return 0
-
-
-# ---- the cell's process ----------------------------------------------------------------------
+    return RunDir(run_dir).logged_step()
 
 
 def thread_env(cores: int) -> dict:

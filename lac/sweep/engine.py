@@ -44,6 +44,7 @@ from lac.core.atomic import atomic_write_text
 from lac.core.errors import UserError
 from lac.data import generate as generation  # (called through the module: tests stand in for it)
 from lac.data.names import parse, shard_files
+from lac.run.rundir import RunDir
 from lac.sweep.cell import (
     BUSY_EXIT,
     CONFLICT_EXIT,
@@ -284,7 +285,7 @@ class _Tally:
         if rc == 0 and run_state(run_dir, self.steps[name]) == "done":
             self.state[name] = "done"
             entry.update(state="done", error=None)
-            score = json.loads((run_dir / "summary.json").read_text()).get("score")
+            score = (RunDir(run_dir).summary() or {}).get("score")
             self.view.write(f"done   {name}" + ("" if score is None else f" (score {100 * score:.1f}%)"), self.log)
             self.failed.pop(name, None)
             again = False
