@@ -165,3 +165,19 @@ def test_no_module_imports_another_modules_private_name():
         if alias.name.startswith("_") and not alias.name.startswith("__")
     ]
     assert not private, private
+
+
+def test_no_family_name_is_compared_as_a_string_in_the_algorithm_or_the_runs():
+    """What differs by family is the family's to say (its Traits, its hooks, its networks): the update, the networks,
+    a run's build and the zoo never branch on a family's name. (Per-family tables keyed by name, the FQL paper's
+    values in lac/hyperparams.py and the latency bench's method labels, are data, not branches.)"""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    pattern = re.compile(r"family\s*(==|!=|in)\s*[(\"']")
+    where = [*root.glob("lac/algo/*.py"), *root.glob("lac/run/*.py"), *root.glob("lac/cli/*.py"),
+             *root.glob("lac/export/*.py"), *root.glob("lac/sweep/*.py"), *root.glob("lac/report/*.py")]  # fmt: skip
+    found = [f"{py.relative_to(root)}:{i}" for py in where for i, line in enumerate(py.read_text().splitlines(), 1)
+             if pattern.search(line)]  # fmt: skip
+    assert not found, found

@@ -191,10 +191,9 @@ def make_critic(cfg, outputs: int | None = None, ensemble: int | None = None) ->
     return stacked(**kwargs)
 
 
-def make_actor(cfg, action_dim: int) -> Actor:
+def make_actor(cfg, action_dim: int, final_scale: float = 0.0) -> Actor:
     """The deterministic families' actor, ``tanh(MLP(s))``: LAC's (GELU, lecun-normal), or ReBRAC's as the FQL
-    repository builds it (Glorot-uniform, the last kernel at scale 0.01)."""
-    final_scale = 0.01 if cfg.family == "rebrac" else 0.0
+    repository builds it (Glorot-uniform, the last kernel at ``final_scale`` 0.01)."""
     return Actor(tuple(cfg.actor_hidden), action_dim, final_scale=final_scale, squash=True)
 
 

@@ -390,12 +390,13 @@ def reproduce_card(cfg, run_dir: Path, training_step: int | None) -> str:
     schedule, kept as planned."""
     import dataclasses
 
+    from lac.algo.actors import FAMILY_CLASSES
     from lac.report.runs import reproduce_command
 
     if training_step is not None and training_step < cfg.steps + cfg.online_steps:
-        horizon = (cfg.consistency_horizon or cfg.steps) if cfg.family == "cac" else cfg.consistency_horizon
+        cfg = FAMILY_CLASSES[cfg.family].first_plan(cfg)  # (what stays as planned: CAC's schedule)
         offline = min(training_step, cfg.steps)
-        cfg = dataclasses.replace(cfg, steps=offline, online_steps=training_step - offline, consistency_horizon=horizon)
+        cfg = dataclasses.replace(cfg, steps=offline, online_steps=training_step - offline)
     return reproduce_command(cfg, run_dir)
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import jax
 
 from lac import __version__
+from lac.algo.actors import FAMILY_CLASSES
 from lac.algo.agent import LAC
 from lac.config import ONLINE_SETTINGS, RESUME_SETTINGS, Config, value_support
 from lac.core.evaluate import make_env
@@ -112,8 +113,8 @@ def open_run(
         raise RunDirError(
             f"{run_dir} already holds a run; continue it with --resume {run_dir} or pick another --run-dir"
         )
-    if not resume and cfg.family == "cac" and cfg.consistency_horizon is None:
-        cfg = dataclasses.replace(cfg, consistency_horizon=cfg.steps)  # the schedule is the first plan's
+    if not resume:
+        cfg = FAMILY_CLASSES[cfg.family].first_plan(cfg)  # (CAC's schedule is the first plan's)
     cfg.validate()
     run_dir.mkdir(parents=True, exist_ok=True)
     return cfg, run_dir

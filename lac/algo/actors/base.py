@@ -79,6 +79,12 @@ class Family:
         """This family's answers (a family whose answers depend on the config reads ``self.cfg``)."""
         return Traits()
 
+    @staticmethod
+    def first_plan(cfg):
+        """The config as a new run fixes it at its start: what must not move when the run is later extended or
+        cut (CAC's noise schedule is its first plan's length)."""
+        return cfg
+
     def describe(self) -> dict:
         """What the run's metadata records of the family (docs/families.md has the reasons)."""
         t = self.traits

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -88,6 +90,13 @@ class CAC(Generative):
         "the min); the EMA actor (0.995 every 5 steps from step 1000) is the consistency teacher; inference: "
         "one of num_samples multistep samples drawn by softmax of the target critic's Q"
     )
+
+    @staticmethod
+    def first_plan(cfg):
+        """The consistency schedule's horizon: the first plan's steps, unless given."""
+        if cfg.consistency_horizon is not None:
+            return cfg
+        return dataclasses.replace(cfg, consistency_horizon=cfg.steps)
 
     def make_traits(self) -> Traits:
         return Traits(

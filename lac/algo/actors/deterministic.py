@@ -11,10 +11,11 @@ class DPG(Family):
     """pi(s) = tanh(MLP(s)); loss -Q(s, pi(s)) + BC in one of three forms; targets from the target actor."""
 
     name = "deterministic"
+    actor_final_scale = 0.0  # the last kernel's init scale (0: flax's default; ReBRAC's 0.01)
 
     @property
     def actor(self):
-        return make_actor(self.cfg, self.act_dim)
+        return make_actor(self.cfg, self.act_dim, final_scale=self.actor_final_scale)
 
     def init(self, key, obs):
         return self.actor.init(key, obs)["params"]

@@ -31,6 +31,7 @@ class ReBRAC(DPG):
     networks does in the source), in one joint update."""
 
     name = "rebrac"
+    actor_final_scale = 0.01  # the FQL repository's ReBRAC actor: its last kernel at scale 0.01
     choices = (
         "-Q/stopgrad(mean|Q|) + alpha_1 ||pi(s) - a||^2 (Q the min of the critics); target "
         "G + gamma^n (Q_target(s', a') - alpha_2 ||a' - a'_data||^2) with a' = pi_target(s') + clipped noise "
