@@ -2,11 +2,14 @@
 as one stacked state, fine-tune one online, and export one run to ONNX, C and int8 C with the clock frozen and the
 run at a fixed path; print a sha256 per train state and per exported file. Run it at two commits (a worktree of the
 older one on PYTHONPATH) into the same WORK folder; the same lines mean the same behaviour, leaf for leaf and byte
-for byte:
+for byte. Both export the same run, the first call's (a run's metadata records its path and start time, which an
+artifact's description carries), so the exports compare the exporters alone:
 
     PYTHONPATH=OLD_TREE python -P tests/state_digest.py /tmp/digest before
     PYTHONPATH=NEW_TREE python -P tests/state_digest.py /tmp/digest after
     diff /tmp/digest/before.txt /tmp/digest/after.txt
+
+``--exports-only`` skips the training (the export source must exist).
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ def file_digest(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def main(work: Path, label: str) -> list[str]:
+def main(work: Path, label: str, train_too: bool = True) -> list[str]:
     from lac.config import PRESETS, make_config
     from lac.data.generate import generate
     from lac.run.train import restore, train
@@ -50,7 +53,11 @@ def main(work: Path, label: str) -> list[str]:
     except ImportError:  # (before the move)
         from lac.run.online import finetune
 
-    data, out = work / "data", work / label
+    data, out, source = work / "data", work / label, work / "export-source"
+    if not train_too:
+        lines = exports(source, work / "export-run")
+        (work / f"{label}.txt").write_text("\n".join(lines) + "\n")
+        return lines
     if not (data / "puzzle-3x3-play-v0.npz").exists():
         generate("puzzle-3x3-play-v0", data, progress=False, episodes=3, val_episodes=1, episode_steps=120, workers=2)
     shutil.rmtree(out, ignore_errors=True)
@@ -68,7 +75,9 @@ def main(work: Path, label: str) -> list[str]:
     lines += [f"tiny seeds-together {s} {state_digest(restore(out / f'seeds{s}', make_env=False)[1])}" for s in (0, 1)]
     finetune(out / "tiny", 8, out / "tiny-online", settings={"eval_episodes": 0}, log=quiet)
     lines.append(f"tiny fine-tuned 8 online {state_digest(restore(out / 'tiny-online', make_env=False)[1])}")
-    lines += exports(out / "tiny", work / "export-run")
+    if not source.exists():  # the first call's run is every call's export source
+        shutil.copytree(out / "tiny", source)
+    lines += exports(source, work / "export-run")
     (work / f"{label}.txt").write_text("\n".join(lines) + "\n")
     return lines
 
@@ -94,4 +103,4 @@ def exports(run: Path, fixed: Path) -> list[str]:
 
 
 if __name__ == "__main__":
-    print("\n".join(main(Path(sys.argv[1]), sys.argv[2])))
+    print("\n".join(main(Path(sys.argv[1]), sys.argv[2], train_too="--exports-only" not in sys.argv[3:])))
