@@ -73,16 +73,24 @@ def test_the_repository_ships_a_license_a_citation_a_changelog_and_type_informat
     assert (root / "lac" / "py.typed").exists()  # PEP 561: it covers lac.runtime and lac.export
 
 
-def test_no_function_in_the_package_is_over_80_lines():
-    """A function a maintainer reads in one screen: none in lac/ runs past 80 lines (docstring included)."""
+def _package_nodes():
+    """``(path relative to the repository, node)`` for every syntax node of every module in lac/."""
     import ast
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
+    for py in sorted(root.glob("lac/**/*.py")):
+        for node in ast.walk(ast.parse(py.read_text())):
+            yield py.relative_to(root).as_posix(), node
+
+
+def test_no_function_in_the_package_is_over_80_lines():
+    """A function a maintainer reads in one screen: none in lac/ runs past 80 lines (docstring included)."""
+    import ast
+
     long = [
-        f"{py.relative_to(root)}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
-        for py in sorted(root.glob("lac/**/*.py"))
-        for n in ast.walk(ast.parse(py.read_text()))
+        f"{rel}:{n.lineno} {n.name} ({n.end_lineno - n.lineno + 1} lines)"
+        for rel, n in _package_nodes()
         if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)) and n.end_lineno - n.lineno + 1 > 80
     ]
     assert not long, long
@@ -153,13 +161,10 @@ def test_the_package_has_no_import_cycle_not_even_through_a_deferred_import():
 def test_no_module_imports_another_modules_private_name():
     """A name with a leading underscore stays in its module: no ``from lac.x import _name`` anywhere in lac/."""
     import ast
-    from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
     private = [
-        f"{py.relative_to(root)}:{node.lineno} {node.module}.{alias.name}"
-        for py in sorted(root.glob("lac/**/*.py"))
-        for node in ast.walk(ast.parse(py.read_text()))
+        f"{rel}:{node.lineno} {node.module}.{alias.name}"
+        for rel, node in _package_nodes()
         if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("lac")
         for alias in node.names
         if alias.name.startswith("_") and not alias.name.startswith("__")
