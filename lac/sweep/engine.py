@@ -44,13 +44,9 @@ from lac.core.atomic import atomic_write_text
 from lac.core.errors import UserError
 from lac.data import generate as generation  # (called through the module: tests stand in for it)
 from lac.data.names import parse, shard_files
-from lac.run.rundir import RunDir
 from lac.sweep.cell import (
-    BUSY_EXIT,
-    CONFLICT_EXIT,
     cell_command,
     cell_conflicts,
-    current_step,
     learning_fields,
     main,
     planned_steps,
@@ -60,6 +56,7 @@ from lac.sweep.cell import (
     with_defaults,
 )
 from lac.sweep.spec import Cell, SweepSpecError, expand, read_spec
+from lac.sweep.tally import Tally, View
 
 if TYPE_CHECKING:
     from lac.data.names import DatasetName
@@ -107,69 +104,7 @@ def prepare(spec_path: str | os.PathLike[str], sweep_dir: str | os.PathLike[str]
     return cells, spec
 
 
-def _last_error(log: Path) -> str:
-    try:
-        lines = [ln for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
-    except OSError:
-        return "no log"
-    return lines[-1][:300] if lines else "no output"
-
-
 # ---- the driver ------------------------------------------------------------------------------
-
-
-class _View:
-    """Live view: one bar over the sweep's gradient steps (its ETA is the sweep's), counts in the postfix."""
-
-    def __init__(self, cells: list[Cell], sweep_dir: Path, progress: bool) -> None:
-        self.cells, self.sweep_dir = cells, sweep_dir
-        self.total = sum(planned_steps(c.config) for c in cells)
-        self.bar = None
-        if progress:
-            from tqdm import tqdm  # (the train extra)
-
-            # Steps already done before this invocation count as initial, so the rate (and ETA) is this one's.
-            initial = min(self.total, sum(current_step(sweep_dir / "runs" / c.name) for c in cells))
-            self.bar = tqdm(total=self.total, initial=initial, desc="sweep", unit="step", dynamic_ncols=True)
-        self.rate: dict[str, tuple[float, int]] = {}
-        # a resumed cell goes back to its checkpoint (its log is cut there): the bar never goes back with it
-        self.seen = {c.name: current_step(sweep_dir / "runs" / c.name) for c in cells}
-
-    def update(self, state: dict[str, str]) -> None:
-        if self.bar is None:
-            return
-        done_steps, speeds = 0, []
-        now = time.time()
-        for c in self.cells:
-            run_dir = self.sweep_dir / "runs" / c.name
-            step = planned_steps(c.config) if state[c.name] == "done" else current_step(run_dir)
-            self.seen[c.name] = max(self.seen[c.name], step)
-            done_steps += self.seen[c.name]
-            if state[c.name] == "running":
-                t0, s0 = self.rate.setdefault(c.name, (now, step))
-                if now - t0 > 5 and step > s0:
-                    speeds.append(f"{c.name} {step} ({(step - s0) / (now - t0):.1f}/s)")
-        self.bar.n = min(done_steps, self.total)
-        counts = {k: sum(1 for v in state.values() if v == k) for k in ("queued", "running", "done", "failed")}
-        self.bar.set_postfix_str(
-            " ".join(f"{k} {v}" for k, v in counts.items()) + (" | " + "; ".join(speeds) if speeds else ""),
-            refresh=False,
-        )
-        self.bar.refresh()
-
-    def write(self, msg: str, log: Log = print) -> None:
-        (self.bar.write if self.bar is not None else log)(msg)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
-def _read_status(sweep_dir: Path) -> dict:
-    try:
-        return json.loads((sweep_dir / "status.json").read_text())
-    except (OSError, ValueError):
-        return {}
 
 
 def run_sweep(
@@ -222,8 +157,8 @@ def run_sweep(
         f"sweep {sweep_dir}: {len(cells)} runs, {len(skipped)} already finished, "
         f"{len(cells) - len(skipped)} to run on the {engine} engine"
     )
-    view = _View(cells, sweep_dir, progress)
-    tally = _Tally(sweep_dir, cells, state, spec.get("retries", 1), view, log)
+    view = View(cells, sweep_dir, progress)
+    tally = Tally(sweep_dir, cells, state, spec.get("retries", 1), view, log)
     attempts, finish, failed = tally.attempts, tally.finish, tally.failed
     try:
         if engine == "local":
@@ -267,51 +202,11 @@ def _initial_state(cells: list, sweep_dir: Path) -> dict[str, str]:
     return state
 
 
-class _Tally:
-    """Each cell's attempts and how they ended, written to the sweep's status.json after every one."""
-
-    def __init__(self, sweep_dir: Path, cells: list, state: dict[str, str], retries: int, view, log: Log) -> None:
-        self.sweep_dir, self.state, self.retries, self.view, self.log = sweep_dir, state, retries, view, log
-        self.steps = {c.name: planned_steps(c.config) for c in cells}
-        self.status = _read_status(sweep_dir)
-        self.attempts = {c.name: 0 for c in cells}
-        self.failed: dict[str, str] = {}
-
-    def finish(self, name: str, rc: int) -> bool:
-        """Record an attempt's end; True if the cell should be queued again."""
-        run_dir = self.sweep_dir / "runs" / name
-        entry = self.status.setdefault(name, {"attempts": 0})
-        entry["attempts"] = entry.get("attempts", 0) + 1
-        if rc == 0 and run_state(run_dir, self.steps[name]) == "done":
-            self.state[name] = "done"
-            entry.update(state="done", error=None)
-            score = (RunDir(run_dir).summary() or {}).get("score")
-            self.view.write(f"done   {name}" + ("" if score is None else f" (score {100 * score:.1f}%)"), self.log)
-            self.failed.pop(name, None)
-            again = False
-        else:
-            error = (
-                "busy: trained by another process"
-                if rc == BUSY_EXIT
-                else _last_error(self.sweep_dir / "logs" / f"{name}.log")
-            )
-            self.failed[name] = error
-            entry.update(state="failed", error=error, exit_code=rc)
-            again = rc not in (BUSY_EXIT, CONFLICT_EXIT) and self.attempts[name] <= self.retries
-            self.state[name] = "queued" if again else "failed"
-            self.view.write(
-                f"failed {name} (attempt {self.attempts[name]}, exit {rc}): {error}" + ("; retrying" if again else ""),
-                self.log,
-            )
-        atomic_write_text(self.sweep_dir / "status.json", json.dumps(self.status, indent=2) + "\n")
-        return again
-
-
 def _cores() -> list[int]:
     return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else list(range(os.cpu_count() or 1))
 
 
-def _generate_data(cells: list[Cell], state: dict[str, str], view: _View, log: Log) -> None:
+def _generate_data(cells: list[Cell], state: dict[str, str], view: View, log: Log) -> None:
     """Generate each missing dataset that queued runs would generate, once, on all the sweep's cores, before
     they start: otherwise the first run generates it on its own share while the others wait for it."""
     wanted: dict[tuple[str, str | None], DatasetName] = {}
@@ -340,7 +235,7 @@ def _local(
     state: dict[str, str],
     attempts: dict[str, int],
     finish: Callable[[str, int], bool],
-    view: _View,
+    view: View,
     jobs: int | None,
     cpus_per_run: int | None,
     poll: float,
@@ -429,7 +324,7 @@ def _ray(
     state: dict[str, str],
     attempts: dict[str, int],
     finish: Callable[[str, int], bool],
-    view: _View,
+    view: View,
     cpus_per_run: int,
     gpus_per_run: float,
     address: str | None,
