@@ -89,11 +89,12 @@ def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_
     (bin_ / "lac").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path}/carded\n')
     (bin_ / "lac").chmod(0o755)
     sweep.mkdir()
-    (sweep / "spec.toml").write_text('name = "z"\nseeds = [0, 1]\n[zoo_seed]\nlac-s = 1\n')
+    (sweep / "spec.toml").write_text('name = "z"\nseeds = [0, 1]\n[zoo_seed]\nlac-s = 1\nidql = false\n')
     _finished_run(sweep, "scene-task1-lac-s-s0", "lac-s", 0)  # not the spec's zoo seed for lac-s
     _finished_run(sweep, "scene-task1-lac-s-s1", "lac-s", 1)  # the zoo seed; its entry was carded at 40 steps
     _finished_run(sweep, "scene-task1-td3bc-s0", "td3bc", 0)  # the default zoo seed; already carded at its steps
     _finished_run(sweep, "scene-task1-fql-s0", "fql", 0)  # no entry yet
+    _finished_run(sweep, "scene-task1-idql-s0", "idql", 0)  # no entry yet, but the spec cards no idql
     _finished_run(sweep, "scene-task1-lac-s-n_step1-s0", "lac-s", 0)  # an ablation stays a run
     _finished_run(sweep, "scene-task2-lac-s-s1", "lac-s", 1, online=100)  # fine-tuned: stays a run
     unfinished = _finished_run(sweep, "scene-task1-rebrac-s0", "rebrac", 0)
@@ -111,7 +112,14 @@ def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_
     copies = sorted(p.name for p in (repo / "docs" / "results" / "runs").iterdir())
     # every finished run is copied, the unfinished rebrac not; task 2's fine-tuned run would be copied to the same
     # pre-lac-s-s1 as task 1's, which came first and is kept (so an order file never puts two tasks under one prefix)
-    assert copies == ["pre-fql-s0", "pre-lac-s-n_step1-s0", "pre-lac-s-s0", "pre-lac-s-s1", "pre-td3bc-s0"]
+    assert copies == [
+        "pre-fql-s0",
+        "pre-idql-s0",
+        "pre-lac-s-n_step1-s0",
+        "pre-lac-s-s0",
+        "pre-lac-s-s1",
+        "pre-td3bc-s0",
+    ]
     assert (repo / "docs/results/runs/pre-fql-s0/eval.jsonl").exists()
     carded = (tmp_path / "carded").read_text().splitlines()
     # each pass cards what is due (the stand-in writes no card, so the second pass asks again)

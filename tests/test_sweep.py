@@ -286,6 +286,7 @@ def test_an_unset_cac_horizon_matches_a_run_this_sweep_started_not_one_copied_in
         ({"envs": [ENV], "seeds": [0, 1], "zoo_seed": {"lac-s": 2}}, "zoo_seed"),
         ({"envs": [ENV], "zoo_seed": {"td3bc": 0}}, "zoo_seed"),
         ({"envs": [ENV], "zoo_seed": [1]}, "zoo_seed"),
+        ({"envs": [ENV], "zoo_seed": {"lac-s": True}}, "zoo_seed"),
         ({"envs": [ENV], "set": {"steps": 1.5}}, "steps must be an integer, got 1.5"),
         ({"envs": [ENV], "grid": {"actor_hidden": [[64, 64], [64.5]]}}, "actor_hidden must be a list of integers"),
         ({"envs": [ENV], "set": {"lr": "fast"}}, "lr must be a number"),
@@ -294,6 +295,11 @@ def test_an_unset_cac_horizon_matches_a_run_this_sweep_started_not_one_copied_in
 def test_spec_errors_are_clear_before_any_run(spec, match):
     with pytest.raises(SweepSpecError, match=match):
         expand(spec)
+
+
+def test_a_spec_may_card_no_seed_of_a_preset():
+    """``[zoo_seed] preset = false``: the harvest cards none of that preset's runs; the cells train as before."""
+    assert len(expand({"envs": [ENV], "seeds": [0, 1], "zoo_seed": {"lac-s": False}})) == 2
 
 
 def test_spec_error_from_the_cli_starts_nothing(tmp_path):

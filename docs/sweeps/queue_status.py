@@ -53,14 +53,15 @@ def finished(run: Path) -> bool:
 
 def zoo_due(run: Path, spec_toml: Path, zoo: Path) -> bool:
     """Whether ``harvest.sh --zoo`` cards a finished run: a preset as it is (not an ablation), trained offline, the
-    seed the spec's ``[zoo_seed]`` names for it (default 0), whose entry is missing or was carded from fewer steps
-    (e.g. from the 40K checkpoint of a 100K run, or from another seed's)."""
+    seed the spec's ``[zoo_seed]`` names for it (default 0; ``false`` cards none of that preset), whose entry is
+    missing or was carded from fewer steps (e.g. from the 40K checkpoint of a 100K run, or from another seed's)."""
     cfg = json.loads(RunDir(run).config_file.read_text())
     preset, seed = cfg["preset"], int(cfg["seed"])
     if short_name(run.name) != f"{preset}-s{seed}" or int(cfg.get("online_steps") or 0) > 0:
         return False
     spec = tomllib.loads(spec_toml.read_text()) if spec_toml.exists() else {}
-    if seed != spec.get("zoo_seed", {}).get(preset, 0):
+    carded_seed = spec.get("zoo_seed", {}).get(preset, 0)  # false: the spec cards no seed of this preset
+    if carded_seed is False or seed != carded_seed:
         return False
     task = re.match(r"^(.*?-task[0-9])-", run.name)
     if task is None:

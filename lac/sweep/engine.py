@@ -15,7 +15,7 @@ A spec (TOML) names environments x presets x overrides x seeds::
     [[variants]]                     # a list of configurations (a table each), crossed with the rest;
     [[variants]]                     # an empty table is the preset as it is
     critic_loss = "mse"
-    [zoo_seed]                       # which seed of a preset docs/sweeps/harvest.sh --zoo cards (default 0)
+    [zoo_seed]                       # which seed of a preset docs/sweeps/harvest.sh --zoo cards (0; false: none)
     lac-s = 1
 
 The sweep directory holds ``spec.toml`` (the spec as given), ``sweep.json`` (every cell's resolved

@@ -100,13 +100,17 @@ def expand(spec: dict) -> list[Cell]:
     retries = spec.get("retries", 1)
     if not isinstance(retries, int) or isinstance(retries, bool) or retries < 0:
         raise SweepSpecError(f"retries must be an integer >= 0, got {retries!r}")
-    # [zoo_seed]: which seed of a preset docs/sweeps/harvest.sh --zoo puts in the zoo (default 0); training ignores it
+    # [zoo_seed]: which seed of a preset docs/sweeps/harvest.sh --zoo puts in the zoo (default 0), or false for none;
+    # training ignores it
     zoo_seed = spec.get("zoo_seed", {})
     if not isinstance(zoo_seed, dict):
-        raise SweepSpecError("[zoo_seed] must be a table of preset = seed")
+        raise SweepSpecError("[zoo_seed] must be a table of preset = seed (or false)")
     for preset, seed in zoo_seed.items():
-        if preset not in presets or not isinstance(seed, int) or isinstance(seed, bool) or seed not in seeds:
-            raise SweepSpecError(f"[zoo_seed] {preset} = {seed!r}: name one of the spec's presets and one of its seeds")
+        a_seed = isinstance(seed, int) and not isinstance(seed, bool) and seed in seeds
+        if preset not in presets or not (a_seed or seed is False):
+            raise SweepSpecError(
+                f"[zoo_seed] {preset} = {seed!r}: name one of the spec's presets and one of its seeds (or false)"
+            )
 
     own_data = "dataset" in fixed or "dataset" in grid  # envs are then only the runs' names
     for env in [] if own_data else envs:
