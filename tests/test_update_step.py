@@ -8,7 +8,8 @@ import pytest
 
 from lac.algo.agent import LAC
 from lac.algo.losses import polyak
-from lac.config import PRESETS, make_config
+from lac.config import make_config
+from lac.presets import PRESETS
 
 OBS, ACT, B = 6, 2, 16
 # each family with its own critic in the fast tier; on the LAC critic (compiled through its deeper network) in the

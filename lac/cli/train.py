@@ -51,7 +51,7 @@ UNSET_MEANS = {
 
 
 def add(sub) -> None:
-    from lac.config import PRESETS
+    from lac.presets import PRESETS
 
     p = sub.add_parser(
         "train",
