@@ -13,7 +13,7 @@ import lac
 from lac.export.artifact import ParityError, export_policy
 from lac.run.train import restore
 from lac.runtime import LoadError
-from lac.runtime.backends import sidecar_path
+from lac.runtime.backends import BackendError, read_sidecar, sidecar_path
 
 
 def jax_actor(run_dir):
@@ -339,3 +339,19 @@ def test_onnx_runtime_execution_providers_pass_through_and_a_missing_one_is_name
     assert "CPUExecutionProvider" in str(e.value)  # the ones that are there, named
     with pytest.raises(lac.LoadError, match="providers are ONNX Runtime's"):
         lac.load(exported_runs["lac-s"]["tflite"], providers=["CPUExecutionProvider"])
+
+
+def test_a_sidecar_is_read_as_one_json_object_or_refused_by_name(tmp_path):
+    """The JSON beside a .tflite or a native library: missing, not JSON, or not an object, each error names it."""
+    lib = tmp_path / "policy.so"
+    with pytest.raises(BackendError, match=r"policy.so has no record policy.so.json beside it"):
+        read_sidecar(lib, missing="record {name} beside it", what="a record")
+    side = sidecar_path(lib)
+    side.write_text("{not json")
+    with pytest.raises(BackendError, match=r"policy.so.json is not valid JSON"):
+        read_sidecar(lib, missing="", what="a record")
+    side.write_text("[1, 2]")
+    with pytest.raises(BackendError, match=r"policy.so.json is not a record$"):
+        read_sidecar(lib, missing="", what="a record")
+    side.write_text('{"format": "x"}')
+    assert read_sidecar(lib, missing="", what="a record") == {"format": "x"}

@@ -330,17 +330,12 @@ class LiteRTBackend(PerThread):
     def from_path(cls, path: Path, threads: int = 1, verify: bool = True) -> LiteRTBackend:
         """Load a ``.tflite`` with its JSON description; with ``verify``, both digests must match."""
         side = sidecar_path(path)
-        if not side.exists():
-            raise BackendError(
-                f"{path} has no description {side.name} beside it; a LAC TFLite artifact is the "
-                f".tflite file and its .json (re-export with lac export --format tflite)"
-            )
-        try:
-            meta = json.loads(side.read_text())
-        except (ValueError, UnicodeDecodeError) as e:
-            raise BackendError(f"{side} is not valid JSON ({e})") from e
-        if not isinstance(meta, dict):
-            raise BackendError(f"{side} is not a LAC policy description (a JSON object)")
+        meta = read_sidecar(
+            path,
+            missing="description {name} beside it; a LAC TFLite artifact is the .tflite file and its .json "
+            "(re-export with lac export --format tflite)",
+            what="a LAC policy description (a JSON object)",
+        )
         model = read_file(path)
         integrity = "unverified"
         if verify:
@@ -427,6 +422,32 @@ class LiteRTBackend(PerThread):
             return interp.get_tensor(o)[0]
 
         return act1
+
+
+def read_sidecar(path: str | os.PathLike[str], missing: str, what: str) -> dict[str, Any]:
+    """The JSON object beside an artifact (``sidecar_path``), or a BackendError that says which file is wrong.
+
+    Args:
+        path: The artifact (a ``.tflite`` or a native library) whose sidecar is read.
+        missing: What the error says the artifact lacks when there is no sidecar; ``{name}`` is the sidecar's name.
+        what: What the sidecar should be, for the error when it holds another JSON value.
+
+    Returns:
+        The sidecar's JSON object.
+
+    Raises:
+        BackendError: The sidecar is missing, is not valid JSON, or is not a JSON object.
+    """
+    side = sidecar_path(path)
+    if not side.exists():
+        raise BackendError(f"{path} has no " + missing.format(name=side.name))
+    try:
+        record = json.loads(side.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise BackendError(f"{side} is not valid JSON ({e})") from None
+    if not isinstance(record, dict):
+        raise BackendError(f"{side} is not {what}")
+    return record
 
 
 def read_file(path: str | os.PathLike[str]) -> bytes:

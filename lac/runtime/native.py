@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from lac.runtime import fastcall
-from lac.runtime.backends import Act1, BackendError, PerThread, read_file, sidecar_path
+from lac.runtime.backends import Act1, BackendError, PerThread, read_file, read_sidecar, sidecar_path
 from lac.runtime.compilers import (
     BASE_FLAGS,
     cache_dir,
@@ -100,7 +100,7 @@ def build(
         raise BackendError(
             f"{c_path} needs a C compiler to load (none of $CC, cc, gcc, clang is on the PATH); "
             f"install one (e.g. apt-get install gcc), or build the library elsewhere with "
-            f"lac.native.build and load the .so with its .json beside it"
+            f"lac.runtime.native.build and load the .so with its .json beside it"
         )
     flags = list(BASE_FLAGS) + (native_flags(cc) if native else [])
     cid = compiler_id(cc)
@@ -154,17 +154,15 @@ def _cache_key(source: bytes, header: bytes, cid: str, flags: list[str], verify:
 
 def _check_library(path: Path) -> dict[str, Any]:
     side = sidecar_path(path)
-    if not side.exists():
-        raise BackendError(
-            f"{path} has no record {side.name} beside it (its digest); build the library with "
-            f"lac.native.build, or load the .c file"
-        )
-    try:
-        record = json.loads(side.read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise BackendError(f"{side} is not valid JSON ({e})") from None
-    if not isinstance(record, dict) or record.get("format") != NATIVE_FORMAT:
-        raise BackendError(f"{side} is not a LAC native library record")
+    what = "a LAC native library record"
+    record = read_sidecar(
+        path,
+        missing="record {name} beside it (its digest); build the library with lac.runtime.native.build, "
+        "or load the .c file",
+        what=what,
+    )
+    if record.get("format") != NATIVE_FORMAT:
+        raise BackendError(f"{side} is not {what}")
     if json_digest_ok(record) is not True:
         raise BackendError(f"{side} failed its integrity check (its description_sha256 does not match)")
     if record.get("machine") != os.uname().machine or (record.get("cpu") not in (None, cpu_fingerprint())):
