@@ -82,17 +82,21 @@ def _finished_run(sweep: Path, cell: str, preset: str, seed: int, steps: int = 2
 
 
 def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_path):
-    """docs/sweeps/harvest.sh end to end, with a stand-in `lac` that records what it was asked to card."""
+    """docs/sweeps/harvest.sh end to end, with a stand-in `lac` that records what it was asked to export and card."""
     repo, sweep, bin_ = tmp_path / "repo", tmp_path / "sweep", tmp_path / "bin"
     repo.mkdir()
     bin_.mkdir()
-    (bin_ / "lac").write_text(f'#!/bin/sh\necho "$@" >> {tmp_path}/carded\n')
+    # the stand-in's export writes the artifact (a second pass exports nothing again); its zoo add writes no card
+    (bin_ / "lac").write_text(
+        f'#!/bin/sh\necho "$@" >> {tmp_path}/carded\n[ "$1" = export ] && touch "$2/policy.onnx"\nexit 0\n'
+    )
     (bin_ / "lac").chmod(0o755)
     sweep.mkdir()
     (sweep / "spec.toml").write_text('name = "z"\nseeds = [0, 1]\n[zoo_seed]\nlac-s = 1\nidql = false\n')
     _finished_run(sweep, "scene-task1-lac-s-s0", "lac-s", 0)  # not the spec's zoo seed for lac-s
     _finished_run(sweep, "scene-task1-lac-s-s1", "lac-s", 1)  # the zoo seed; its entry was carded at 40 steps
-    _finished_run(sweep, "scene-task1-td3bc-s0", "td3bc", 0)  # the default zoo seed; already carded at its steps
+    td3bc = _finished_run(sweep, "scene-task1-td3bc-s0", "td3bc", 0)  # the default zoo seed, carded at its steps
+    (td3bc / "policy.onnx").write_bytes(b"exported before")  # and exported: not exported again
     _finished_run(sweep, "scene-task1-fql-s0", "fql", 0)  # no entry yet
     _finished_run(sweep, "scene-task1-idql-s0", "idql", 0)  # no entry yet, but the spec cards no idql
     _finished_run(sweep, "scene-task1-lac-s-n_step1-s0", "lac-s", 0)  # an ablation stays a run
@@ -121,13 +125,19 @@ def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_
         "pre-td3bc-s0",
     ]
     assert (repo / "docs/results/runs/pre-fql-s0/eval.jsonl").exists()
-    carded = (tmp_path / "carded").read_text().splitlines()
-    # each pass cards what is due (the stand-in writes no card, so the second pass asks again)
-    assert (
-        carded
-        == [f"zoo add {sweep}/runs/{c} --episodes 50 --seed 0" for c in ("scene-task1-fql-s0", "scene-task1-lac-s-s1")]
-        * 2
-    )
+    asked = (tmp_path / "carded").read_text().splitlines()
+    # the first pass exports every finished run without an artifact, the unfinished rebrac's and the exported
+    # td3bc's not; each pass cards what is due (the stand-in writes no card, so the second pass asks again)
+    exported = ["scene-task1-fql-s0", "scene-task1-idql-s0", "scene-task1-lac-s-n_step1-s0", "scene-task1-lac-s-s0",
+                "scene-task1-lac-s-s1", "scene-task2-lac-s-s1"]  # fmt: skip
+    due = ("scene-task1-fql-s0", "scene-task1-lac-s-s1")
+
+    def card(c):
+        return f"zoo add {sweep}/runs/{c} --episodes 50 --seed 0"
+
+    first = [line for c in exported for line in [f"export {sweep}/runs/{c}"] + [card(c)] * (c in due)]
+    assert asked == first + [card(c) for c in due]
+    assert (sweep / "runs/scene-task1-td3bc-s0/policy.onnx").read_bytes() == b"exported before"
     assert queue_status.main(["--finished", str(sweep / "runs" / "scene-task1-fql-s0")]) == 0
     assert queue_status.main(["--finished", str(unfinished)]) == 1
 

@@ -1,10 +1,11 @@
 #!/bin/bash
 # Keep what a sweep has finished before its machine goes: every run of SWEEP_DIR whose summary.json is at its
 # planned steps gets its small files (config, metadata, metrics, evaluations, summary, learning curve) copied to
-# docs/results/runs/PREFIX-<preset>-s<seed>, once; with --zoo, a preset trained offline, at the seed the spec's
-# [zoo_seed] names for it (default 0), not yet in the zoo or carded from fewer steps (an earlier checkpoint, another
-# seed), becomes a zoo entry (`lac zoo add`: its ONNX artifact, 50 seeded episodes, a card and a video); the rule is
-# zoo_due in queue_status.py. Idempotent: run it as often as you like, e.g. after each stage of a sweep.
+# docs/results/runs/PREFIX-<preset>-s<seed>, once, and its actor exported beside its checkpoints (RUN/policy.onnx,
+# `lac export`, parity-gated: the trained artifact Figure 1 times). With --zoo, a preset trained offline, at the seed
+# the spec's [zoo_seed] names for it (default 0; false: none), not yet in the zoo or carded from fewer steps (an
+# earlier checkpoint, another seed), becomes a zoo entry (`lac zoo add`: its ONNX artifact, 50 seeded episodes, a
+# card and a video); the rule is zoo_due in queue_status.py. Idempotent: run it as often as you like.
 #   bash docs/sweeps/harvest.sh SWEEP_DIR PREFIX [--zoo]
 # Where they go: the repository this script is in, or $LAC_RESULTS_REPO (the queue runs from a snapshot of the code
 # and harvests into the working repository).
@@ -26,6 +27,9 @@ for run in "$DIR"/runs/*/; do
       [ -f "$run/$f" ] && cp "$run/$f" "$part/"
     done
     mv -T "$part" "$dest" && echo "harvested $run -> $dest"
+  fi
+  if [ ! -f "$run/policy.onnx" ]; then  # the trained artifact, beside its checkpoints (Figure 1 times it)
+    lac export "$run" || echo "harvest: could not export $run; its files are copied, run lac export on it" >&2
   fi
   if [ "$ZOO" = "--zoo" ] && python -P "$STATUS" --zoo-due "$run" "$DIR/spec.toml" "$LAC_ZOO_DIR"; then
     lac zoo add "$run" --episodes 50 --seed 0
