@@ -24,6 +24,7 @@ import numpy as np
 
 from lac.algo.agent import LAC
 from lac.config import make_config
+from lac.data.dataset import random_batch
 
 OBS, ACT, B = 55, 5, 256
 
@@ -52,16 +53,7 @@ def dense_flops(cfg) -> float:
 
 def batch(rng, next_actions: bool = False):
     """A batch of the sampler's shapes; ``next_actions`` adds the dataset action at s_{t+n} (ReBRAC's penalty)."""
-    b = {
-        "observations": rng.normal(size=(B, OBS)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (B, ACT)).astype(np.float32),
-        "returns": -rng.uniform(0, 30, B).astype(np.float32),
-        "next_observations": rng.normal(size=(B, OBS)).astype(np.float32),
-        "discounts": np.full(B, 0.98, np.float32),
-    }
-    if next_actions:
-        b["next_actions"] = rng.uniform(-1, 1, (B, ACT)).astype(np.float32)
-    return b
+    return random_batch(rng, B, OBS, ACT, max_return=30.0, discount=0.98, next_actions=next_actions)
 
 
 def time_update(preset: str, steps: int) -> tuple[float, float, float]:

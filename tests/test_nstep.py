@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from lac.data.dataset import NStepSampler, OfflineDataset
+from lac.data.dataset import NStepSampler, OfflineDataset, random_batch
 
 
 def build(lengths, rng, p_terminal):
@@ -71,3 +71,13 @@ def test_reward_scale_applies_to_returns():
     raw = NStepSampler(ds, 3, 0.9, 4).gather(ds.valid_index)["returns"]
     scaled = NStepSampler(ds, 3, 0.9, 4, reward_scale=1 / 9).gather(ds.valid_index)["returns"]
     np.testing.assert_allclose(scaled, raw / 9, rtol=1e-5)
+
+
+def test_a_random_batch_has_the_sampler_s_keys_dtypes_and_row_shapes():
+    """random_batch (updates without data: tests, benchmarks) stands in for a sampled batch key for key."""
+    ds = build([5, 7, 3], np.random.default_rng(0), 0.2)
+    sampled = NStepSampler(ds, 4, 0.99, 8, seed=0, next_actions=True).sample()
+    fake = random_batch(np.random.default_rng(0), 8, obs_dim=1, act_dim=1, next_actions=True)
+    assert set(fake) <= set(sampled)
+    assert all(fake[k].dtype == sampled[k].dtype and fake[k].shape == sampled[k].shape for k in fake)
+    assert (fake["returns"] <= 0).all() and (np.abs(fake["actions"]) <= 1).all()

@@ -9,6 +9,7 @@ import pytest
 from lac.algo.agent import LAC
 from lac.algo.losses import polyak
 from lac.config import make_config
+from lac.data.dataset import random_batch
 from lac.presets import PRESETS
 
 OBS, ACT, B = 6, 2, 16
@@ -34,17 +35,7 @@ SMALL = dict(
 
 def synthetic_batch(seed: int, next_actions: bool) -> dict:
     """A batch of the n-step sampler's keys and shapes, drawn at random."""
-    rng = np.random.default_rng(seed)
-    b = {
-        "observations": rng.normal(size=(B, OBS)).astype(np.float32),
-        "actions": rng.uniform(-1, 1, (B, ACT)).astype(np.float32),
-        "returns": -rng.uniform(0, 3, B).astype(np.float32),
-        "next_observations": rng.normal(size=(B, OBS)).astype(np.float32),
-        "discounts": np.full(B, 0.9, np.float32),
-    }
-    if next_actions:
-        b["next_actions"] = rng.uniform(-1, 1, (B, ACT)).astype(np.float32)
-    return b
+    return random_batch(np.random.default_rng(seed), B, OBS, ACT, next_actions=next_actions)
 
 
 def leaves(tree) -> list[np.ndarray]:

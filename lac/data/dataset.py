@@ -195,3 +195,38 @@ class NStepSampler:
 
     def _clip(self, a: np.ndarray) -> np.ndarray:
         return a if self.action_clip is None else np.clip(a, -self.action_clip, self.action_clip)
+
+
+def random_batch(
+    rng: np.random.Generator,
+    size: int,
+    obs_dim: int,
+    act_dim: int,
+    max_return: float = 3.0,
+    discount: float = 0.9,
+    next_actions: bool = False,
+) -> dict[str, np.ndarray]:
+    """A batch with the keys an update reads from ``NStepSampler.sample``, drawn at random (an update without data).
+
+    Args:
+        rng: The generator to draw from.
+        size: Transitions in the batch.
+        obs_dim: Observation size.
+        act_dim: Action size (actions uniform in [-1, 1]).
+        max_return: The n-step returns are uniform in [-max_return, 0].
+        discount: Every transition's discount to its bootstrap state (gamma^n, or 0 at an episode's end).
+        next_actions: Add the dataset action at s_{t+n} (ReBRAC's target penalty needs it).
+
+    Returns:
+        The batch, float32 arrays keyed as the sampler keys them.
+    """
+    b = {
+        "observations": rng.normal(size=(size, obs_dim)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, (size, act_dim)).astype(np.float32),
+        "returns": -rng.uniform(0, max_return, size).astype(np.float32),
+        "next_observations": rng.normal(size=(size, obs_dim)).astype(np.float32),
+        "discounts": np.full(size, discount, np.float32),
+    }
+    if next_actions:
+        b["next_actions"] = rng.uniform(-1, 1, (size, act_dim)).astype(np.float32)
+    return b
