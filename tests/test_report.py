@@ -363,3 +363,20 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert "| [64, 64] | 1,280 | 60.0 (one seed: seed 0) |" in scaling.actor_markdown(rows)
     for draw in (scaling.depth_figure, scaling.nstep_figure, scaling.actor_figure):
         assert draw(rows, tmp_path / f"{draw.__name__}.png").stat().st_size > 10_000
+
+
+def test_lac_report_reads_runs_without_importing_jax():
+    """`lac report` over run directories reads their files and prints the table without paying JAX's import."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    runs = sorted(str(p) for p in (Path(__file__).parents[1] / "docs/results/runs").glob("scene-t5-*"))[:2]
+    code = (
+        "import sys; from lac.cli.main import main\n"
+        "try:\n    main(['report', *sys.argv[1:]])\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+        "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'flax', 'optax')))"
+    )
+    r = subprocess.run([sys.executable, "-c", code, *runs], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert len(runs) == 2 and "| run |" in r.stdout and r.stdout.strip().splitlines()[-1] == "[]"

@@ -97,7 +97,7 @@ def run(args) -> int:
     if args.name and len(args.run_dir) > 1:
         raise UserError("--name names one entry: give one run directory with it")
     if len(args.run_dir) > 1:  # one entry per environment-task and preset: two seeds would overwrite each other
-        from lac.run.build import load_config
+        from lac.run.records import load_config
 
         names: dict[str, str] = {}
         for run_dir in args.run_dir:
@@ -132,7 +132,7 @@ def add_entry(
     from lac.core.evaluate import evaluate
     from lac.core.procs import source_commit
     from lac.export.artifact import export_policy
-    from lac.run.build import load_config
+    from lac.run.records import load_config
     from lac.runtime.latency import Protocol, summarize, time_calls
     from lac.runtime.zoo import replay_platform
 
@@ -229,7 +229,7 @@ def annotate_entry(root: Path, name: str, run_dir: Path | None, episodes: int | 
     and, from ``run_dir`` (the run it was carded from, or its harvested copy), the run's own evaluation at the
     carded step; the entry is rewritten whole (its card.json and card.md)."""
     from lac.core.atomic import atomic_write_text
-    from lac.run.build import load_config
+    from lac.run.records import load_config
 
     dest = root / name
     if not (dest / "card.json").exists():

@@ -8,8 +8,7 @@ from pathlib import Path
 
 from lac.config import RESUME_SETTINGS, Config, ConfigError, make_config, resolve
 from lac.core.errors import UserError
-from lac.run.build import load_config
-from lac.run.records import final_score, read_jsonl
+from lac.run.records import final_score, load_config, read_jsonl
 from lac.run.rundir import RunDir
 from lac.sweep.cell import cell_conflicts, sweep_id
 

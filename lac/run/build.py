@@ -20,6 +20,7 @@ from lac.data.names import parse
 from lac.data.trajectories import box_dict
 from lac.data.user_data import load_own, own_env
 from lac.run.errors import RunDirError
+from lac.run.records import load_config
 from lac.run.rundir import RunDir
 
 
@@ -80,14 +81,6 @@ class Run:
         if self.cfg.dataset is not None:
             return own_env(self.cfg.dataset, self.cfg.eval_env)
         return make_env(self.metadata["env_id"])
-
-
-def load_config(run_dir: Path) -> Config:
-    """A run directory's saved config (``config.json``), as it was written."""
-    path = RunDir(run_dir).config_file
-    if not path.exists():
-        raise RunDirError(f"{run_dir} is not a run directory (no config.json)")
-    return Config.from_dict(json.loads(path.read_text()))
 
 
 def open_run(

@@ -13,8 +13,9 @@ from pathlib import Path
 from lac.config import Config
 from lac.core.atomic import atomic_write_text, fsync_dir
 from lac.run import checkpoint
-from lac.run.build import load_config, resumed_config
+from lac.run.build import resumed_config
 from lac.run.errors import OnlineError, RunDirError
+from lac.run.records import load_config
 from lac.run.rundir import RunDir, step_of
 from lac.run.train import train
 from lac.runtime.zoo import resolve as zoo_resolve

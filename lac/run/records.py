@@ -1,5 +1,5 @@
-"""A run's records on disk: the JSONL logs (read, cut back on resume, mirrored as CSV), the learning curve, and
-the score (Appendix B)."""
+"""A run's records on disk: its saved config, the JSONL logs (read, cut back on resume, mirrored as CSV), the
+learning curve, and the score (Appendix B). No JAX: the reports read runs through it."""
 
 from __future__ import annotations
 
@@ -10,8 +10,18 @@ from pathlib import Path
 
 import numpy as np
 
+from lac.config import Config
 from lac.core.atomic import atomic_write, atomic_write_text
+from lac.run.errors import RunDirError
 from lac.run.rundir import RunDir
+
+
+def load_config(run_dir: Path) -> Config:
+    """A run directory's saved config (``config.json``), as it was written."""
+    path = RunDir(run_dir).config_file
+    if not path.exists():
+        raise RunDirError(f"{run_dir} is not a run directory (no config.json)")
+    return Config.from_dict(json.loads(path.read_text()))
 
 
 def read_jsonl(path: Path) -> list[dict]:

@@ -16,9 +16,9 @@ from tqdm import tqdm
 from lac.config import INFERENCE_SETTINGS, Config
 from lac.run import checkpoint
 from lac.run.bookkeeping import Bookkeeping
-from lac.run.build import Run, load_config, make_sampler, open_run, previous_metadata
+from lac.run.build import Run, make_sampler, open_run, previous_metadata
 from lac.run.errors import RunDirError
-from lac.run.records import write_csv
+from lac.run.records import load_config, write_csv
 from lac.run.rundir import RunDir
 
 
