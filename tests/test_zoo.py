@@ -282,3 +282,39 @@ def test_a_card_carries_three_figures_and_annotate_adds_them_to_an_older_card(ex
     assert main(["zoo", "list", *args]) == 0
     listed = capsys.readouterr().out
     assert "| 50.0% |" in listed and f"(from seed {FRESH_SEED})" in listed and "Three figures per policy" in listed
+
+
+def test_a_card_of_a_run_that_recorded_no_data_file_says_so_and_names_the_carding_file_apart(tmp_path):
+    """A run from before runs recorded their data file: its card's digest is None (not the file that happens to be
+    in the data directory when it is carded), and that file is named apart, as the one that was there."""
+    from lac.cli.zoo import _dataset_record, card_markdown
+    from lac.config import make_config
+    from lac.data.loading import dataset_files, provenance_path
+    from lac.data.names import parse
+
+    cfg = make_config("tiny", env="puzzle-3x3-play-singletask-task1-v0", data_dir=str(tmp_path))
+    train, _ = dataset_files(parse(cfg.env), str(tmp_path))
+    train.parent.mkdir(parents=True, exist_ok=True)
+    prov = {
+        "generated_by": "lac-rl 0.1.0",
+        "ogbench_version": "1.2.2",
+        "seed": 0,
+        "files": {train.name: {"sha256": "ab" * 32}},
+    }
+    provenance_path(train).write_text(json.dumps(prov))
+    recorded = {"dataset_sha256": "cd" * 32, "dataset_provenance": {"seed": 0}}
+    assert _dataset_record(cfg, recorded) == recorded  # what the run recorded, as it recorded it
+    rec = _dataset_record(cfg, {})
+    assert rec["dataset_sha256"] is None and "not recorded" in rec["dataset_provenance"]
+    assert rec["dataset_at_carding"]["dataset_sha256"] == "ab" * 32
+    line = next(x for x in card_markdown(_card_for_markdown(rec)).splitlines() if x.startswith("- data:"))
+    assert line.startswith("- data: not recorded by the run") and "the file here when carded: sha256 `abababab" in line
+
+
+def _card_for_markdown(data: dict) -> dict:
+    """A shipped card with its data record replaced."""
+    from lac.runtime.zoo import zoo_dir
+
+    card = json.loads(next(iter(sorted(zoo_dir().glob("*/*/card.json")))).read_text())
+    card = {k: v for k, v in card.items() if k not in ("dataset_sha256", "dataset_provenance", "dataset_at_carding")}
+    return {**card, **data}
