@@ -160,17 +160,17 @@ def _closing(ev: dict | None, steps: int, episodes: int, doc: dict, zoo: dict | 
             f"{ev['episodes']} episodes (a short demo run; see docs/experiments/ for real budgets)"
         )
     print(
-        f"the exported actor answers in {1000 * lac_s['mean_ms']:.0f} us per action; the 10-step flow actor is "
+        f"the exported actor answers in {1000 * lac_s['mean_ms']:.0f} us per action (mean); the 10-step flow actor is "
         f"{ratios.get('FBRAC', float('nan')):.0f}x and the 10-step diffusion actor "
         f"{ratios.get('IDQL', float('nan')):.0f}x slower here."
     )
     if zoo is not None:  # the closing table: each trained policy's success beside its batch-1 latency
         print(f"\nthe zoo's trained policies on the demo's {zoo_episodes} seeded episodes per task:")
-        print(f"{'policy':34s} {'success':>8s} {'latency':>10s} {'latency vs zoo:' + str(zoo['ref'])}")
+        print(f"{'policy':34s} {'success':>8s} {'p50 latency':>12s} {'vs zoo:' + str(zoo['ref'])}")
         for r in zoo["rows"]:
             base = zoo["ref_ms"]
             ratio = f"{r['p50_ms'] / base:.1f}x" if base else "-"
-            print(f"{'zoo:' + r['name']:34s} {100 * r['success']:7.0f}% {1000 * r['p50_ms']:7.0f} us {ratio:>9s}")
+            print(f"{'zoo:' + r['name']:34s} {100 * r['success']:7.0f}% {1000 * r['p50_ms']:9.0f} us {ratio:>6s}")
         video = next((r for r in zoo["rows"] if "video" in r), None)
         if video is not None:
             print(f"video of zoo:{video['name']} (episode seeds {video['video_seeds']}): {video['video']}")
