@@ -158,7 +158,9 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
     assert t["cac"]["gain"] is None and t["cac"]["lac_critic"]["seeds"] == 0
     text = table5_markdown(rows)
     # fql+lac has one finished seed: the gain is not one the seeds can separate, so it is not in bold
-    assert "| +25.0 | no |" in text and "not run" in text and "lac train --preset fql+lac --seed 1" in text
+    assert (
+        "| +25.0 | one seed on a side |" in text and "not run" in text and "lac train --preset fql+lac --seed 1" in text
+    )
     two = [*rows, row("fql+lac", 2, 30.0)]  # fql+lac seeds 40 and 30 against fql's 10 and 20: separated
     assert "**+20.0** | yes |" in table5_markdown(two)
     overlap = [*rows, row("fql+lac", 2, 15.0)]  # 40 and 15 against 10 and 20: the seeds overlap
@@ -257,6 +259,8 @@ def test_environment_row_is_mean_and_std_over_seeds_and_table3_compares_with_the
     table3 = text.split("Table 3 shape")[1].split("Per seed")[0]
     assert "against `lac-s` (the full configuration)" in table3 and "Δ vs lac-s" in table3
     assert "| puzzle-3x3-play | task1 | td3bc | 20.0 ± 14.1 [10.0, 30.0] | -20.0 (seeds separate) |" in table3
+    # task 2: one finished lac-s seed, so the difference is neither separated nor an overlap
+    assert "| task2 | td3bc | 60.0 ± 14.1 [50.0, 70.0] | +0.0 (one seed on a side: no spread to separate) |" in table3
     fig = plot_seed_bands(rows, tmp_path / "grid.png")
     from PIL import Image
 

@@ -89,6 +89,13 @@ def separated(a: dict, b: dict) -> bool:
     return a["min"] > b["max"] or b["min"] > a["max"]
 
 
+def separation_text(a: dict, b: dict) -> str:
+    """What two cells' seeds say of their difference: they separate, they overlap, or one side has one seed."""
+    if a.get("n", 0) < 2 or b.get("n", 0) < 2:
+        return "one seed on a side: no spread to separate"
+    return "seeds separate" if separated(a, b) else "seeds overlap"
+
+
 def spread_text(c: dict) -> str:
     """``mean ± std [lo, hi]`` of a cell (``mean (one seed)`` for one)."""
     if c["n"] < 2:
@@ -214,7 +221,7 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
                 ref_cell = cells.get((e, task, ref), {})
                 delta = "" if m == ref or c["mean"] is None or base is None else f"{c['mean'] - base:+.1f}"
                 if delta:
-                    delta += " (seeds separate)" if separated(c, ref_cell) else " (seeds overlap)"
+                    delta += f" ({separation_text(c, ref_cell)})"
                 out.append(f"| {e} | {task} | {m} | {_cell_text(c)} | {delta} |")
         out.append("")
     out += [

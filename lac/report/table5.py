@@ -113,7 +113,8 @@ def table5_markdown(rows: list[dict]) -> str:
             gain, sep = "", ""
         else:
             gain = f"**{r['gain']:+.1f}**" if r["separated"] and r["gain"] > 0 else f"{r['gain']:+.1f}"
-            sep = "yes" if r["separated"] else "no"
+            one_seed = min(r["baseline"]["n"], r["lac_critic"]["n"]) < 2
+            sep = "one seed on a side" if one_seed else ("yes" if r["separated"] else "no")
         variant = r["variant"]
         if r.get("controlled"):  # the own critic at the LAC column's gamma: the controlled comparison
             variant = f"(controlled: both at {variant.strip('()')})"
