@@ -78,6 +78,6 @@ def test_a_random_batch_has_the_sampler_s_keys_dtypes_and_row_shapes():
     ds = build([5, 7, 3], np.random.default_rng(0), 0.2)
     sampled = NStepSampler(ds, 4, 0.99, 8, seed=0, next_actions=True).sample()
     fake = random_batch(np.random.default_rng(0), 8, obs_dim=1, act_dim=1, next_actions=True)
-    assert set(fake) <= set(sampled)
+    assert set(fake) == set(sampled) - {"steps"}  # every key an update reads (steps: the window's length, a record)
     assert all(fake[k].dtype == sampled[k].dtype and fake[k].shape == sampled[k].shape for k in fake)
     assert (fake["returns"] <= 0).all() and (np.abs(fake["actions"]) <= 1).all()

@@ -172,3 +172,35 @@ def test_a_harvest_killed_mid_copy_leaves_no_half_copy_and_the_next_pass_copies_
     ]
     assert [p.name for p in runs.iterdir()] == ["pre-lac-s-n_step1-s0"]  # the half copy is gone
     assert queue_status.main(["--finished", str(runs / "pre-lac-s-n_step1-s0")]) == 0
+
+
+def test_harvest_exports_again_after_a_newer_checkpoint_and_goes_on_past_a_failed_export(tmp_path):
+    """An artifact older than the run's last checkpoint (a run continued past an earlier export) is exported again;
+    an export that fails is reported and the harvest goes on to the next run, which it exports."""
+    repo, sweep, bin_ = tmp_path / "repo", tmp_path / "sweep", tmp_path / "bin"
+    repo.mkdir()
+    bin_.mkdir()
+    # the stand-in export fails for the run named "broken" and writes the artifact for the others
+    (bin_ / "lac").write_text(
+        f'#!/bin/sh\necho "$@" >> {tmp_path}/asked\ncase "$2" in *broken*) exit 1 ;; esac\ntouch "$2/policy.onnx"\n'
+    )
+    (bin_ / "lac").chmod(0o755)
+    sweep.mkdir()
+    (sweep / "spec.toml").write_text('name = "z"\nseeds = [0]\n')
+    broken = _finished_run(sweep, "scene-task1-broken-s0", "lac-s", 0)
+    current = _finished_run(sweep, "scene-task1-current-s0", "lac-s", 0)
+    stale = _finished_run(sweep, "scene-task1-stale-s0", "lac-s", 0)
+    for run, artifact_first in ((current, False), (stale, True)):
+        (run / "checkpoints").mkdir()
+        first, then = ("policy.onnx", "checkpoints/ckpt_000000200.msgpack")[:: 1 if artifact_first else -1]
+        (run / first).write_bytes(b"old")
+        os.utime(run / first, (1_000_000, 1_000_000))
+        (run / then).write_bytes(b"new")
+    env = {**os.environ, "PATH": f"{bin_}:{os.environ['PATH']}", "LAC_RESULTS_REPO": str(repo)}
+    r = subprocess.run(["bash", str(ROOT / "docs/sweeps/harvest.sh"), str(sweep), "pre"], env=env, capture_output=True,
+                       text=True)  # fmt: skip
+    assert r.returncode == 0 and f"could not export {broken}" in r.stderr
+    assert (tmp_path / "asked").read_text().splitlines() == [f"export {broken}", f"export {stale}"]
+    assert (current / "policy.onnx").read_bytes() == b"new"  # newer than its checkpoint: kept
+    assert sorted(p.name for p in (repo / "docs/results/runs").iterdir()) == ["pre-broken-s0", "pre-current-s0",
+                                                                             "pre-stale-s0"]  # fmt: skip

@@ -375,7 +375,8 @@ def test_lac_report_reads_runs_without_importing_jax():
     import sys
     from pathlib import Path
 
-    runs = sorted(str(p) for p in (Path(__file__).parents[1] / "docs/results/runs").glob("scene-t5-*"))[:2]
+    stored = Path(__file__).parents[1] / "docs/results/runs"
+    runs = [str(stored / f"scene-t5-{r}") for r in ("td3bc-s0", "td3bc-s1", "idql-s0")]  # two seeds: the bootstrap
     code = (
         "import sys; from lac.cli.main import main\n"
         "try:\n    main(['report', *sys.argv[1:]])\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
@@ -383,4 +384,5 @@ def test_lac_report_reads_runs_without_importing_jax():
     )
     r = subprocess.run([sys.executable, "-c", code, *runs], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert len(runs) == 2 and "| run |" in r.stdout and r.stdout.strip().splitlines()[-1] == "[]"
+    assert "| run |" in r.stdout and "Table 2 shape" in r.stdout and "[29.3, 32.7]" in r.stdout
+    assert r.stdout.strip().splitlines()[-1] == "[]"

@@ -309,6 +309,8 @@ def test_a_card_of_a_run_that_recorded_no_data_file_says_so_and_names_the_cardin
     assert rec["dataset_at_carding"]["dataset_sha256"] == "ab" * 32
     line = next(x for x in card_markdown(_card_for_markdown(rec)).splitlines() if x.startswith("- data:"))
     assert line.startswith("- data: not recorded by the run") and "the file here when carded: sha256 `abababab" in line
+    own = make_config("tiny", env="puzzle-3x3-play-singletask-task1-v0", dataset=str(tmp_path / "mine.npz"))
+    assert _dataset_record(own, {})["dataset_provenance"].startswith("the user's own data")  # its config names it
 
 
 def _card_for_markdown(data: dict) -> dict:

@@ -28,7 +28,10 @@ for run in "$DIR"/runs/*/; do
     done
     mv -T "$part" "$dest" && echo "harvested $run -> $dest"
   fi
-  if [ ! -f "$run/policy.onnx" ]; then  # the trained artifact, beside its checkpoints (Figure 1 times it)
+  # the trained artifact beside its checkpoints (Figure 1 times it): exported once, and again if a checkpoint is newer
+  # (a run continued past an earlier export); a failed export is tried again on the next pass
+  last=$(ls "$run"/checkpoints/ckpt_*.msgpack 2>/dev/null | tail -n 1)
+  if [ ! -f "$run/policy.onnx" ] || { [ -n "$last" ] && [ "$last" -nt "$run/policy.onnx" ]; }; then
     lac export "$run" || echo "harvest: could not export $run; its files are copied, run lac export on it" >&2
   fi
   if [ "$ZOO" = "--zoo" ] && python -P "$STATUS" --zoo-due "$run" "$DIR/spec.toml" "$LAC_ZOO_DIR"; then

@@ -2,7 +2,8 @@
 # The experiment queue: one lane per core walks an order file (default docs/sweeps/queue_order.txt) top to bottom,
 # one cell at a time (one process on one core at nice 19, `lac sweep SPEC --only CELL`), and after each cell copies
 # what finished into the working repository (docs/sweeps/harvest.sh: small files to docs/results/runs/PREFIX-*,
-# seed 0 of a preset into the zoo). Two lanes share the list: a cell the other lane holds answers busy and is passed
+# each finished run's actor exported beside its checkpoints, the spec's [zoo_seed] of each preset into the zoo,
+# default 0, false for none). Two lanes share the list: a cell the other lane holds answers busy and is passed
 # over, a finished one is skipped, an interrupted one resumes from its checkpoint. Sweep directories live outside
 # the work tree, in ROOT/<spec name>. The lanes run the code of a snapshot (a git worktree at a commit), so that
 # edits in the working repository never reach a cell halfway through the queue. Whenever work begins:

@@ -423,10 +423,12 @@ def _dataset_record(cfg, run_meta: dict) -> dict:
     """The training data's digest and provenance as the run recorded them when it trained. A run from before runs
     recorded them has none: its card says so, and names apart the file the data directory held when it was carded
     (which the run may or may not have trained on)."""
-    if "dataset_sha256" in run_meta:
-        return {k: run_meta.get(k) for k in ("dataset_sha256", "dataset_provenance")}
     from lac.data.loading import dataset_record
 
+    if "dataset_sha256" in run_meta:
+        return {k: run_meta.get(k) for k in ("dataset_sha256", "dataset_provenance")}
+    if cfg.dataset is not None:  # the user's own file: its config names it, whenever the run trained
+        return dataset_record(cfg.env, cfg.dataset, cfg.data_dir)
     return {
         "dataset_sha256": None,
         "dataset_provenance": NOT_RECORDED,
