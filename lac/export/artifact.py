@@ -26,8 +26,9 @@ from lac.export.gate import (
 )
 from lac.export.parity import TOLERANCE, measure, parity_noise, parity_observations, selection_parity
 from lac.run.rundir import RunDir
-from lac.runtime.backends import CHECK_NAME, NOISE_NAME, LiteRTBackend, sidecar_path
+from lac.runtime.backends import CHECK_NAME, NOISE_NAME, sidecar_path
 from lac.runtime.integrity import seal_json, seal_onnx, sha256_bytes
+from lac.runtime.litert import LiteRTBackend
 
 FORMAT = "lac-policy"
 # 2: the ONNX file ends with a lac_sha256 digest entry; the TFLite description carries its own digest.

@@ -13,8 +13,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 
-from lac.runtime.backends import BACKENDS, BackendError, Engine, LiteRTBackend, OnnxBackend
+from lac.runtime.backends import BackendError, Engine, OnnxBackend
 from lac.runtime.errors import LoadError
+from lac.runtime.litert import LiteRTBackend
 from lac.runtime.native import NativeBackend
 from lac.runtime.zoo import resolve as zoo_resolve
 
@@ -26,7 +27,8 @@ _F32 = np.dtype(np.float32)
 _get_ident = threading.get_ident
 _F64 = np.dtype(np.float64)
 ENGINES: dict[str, type[OnnxBackend] | type[LiteRTBackend] | type[NativeBackend]] = {
-    **BACKENDS,
+    "onnxruntime": OnnxBackend,
+    "litert": LiteRTBackend,
     "native": NativeBackend,
 }
 SUFFIX = {".onnx": "onnxruntime", ".tflite": "litert", ".c": "native", ".so": "native"}
