@@ -81,18 +81,28 @@ def _finished_run(sweep: Path, cell: str, preset: str, seed: int, steps: int = 2
     return run
 
 
+def _harvest_setup(tmp_path: Path, stand_in: str, spec: str) -> tuple[Path, Path, dict]:
+    """A results repository, a sweep directory with ``spec``, and an environment whose ``lac`` is the shell script
+    ``stand_in`` (the harvest's export and zoo calls go to it)."""
+    repo, sweep, bin_ = tmp_path / "repo", tmp_path / "sweep", tmp_path / "bin"
+    for d in (repo, sweep, bin_):
+        d.mkdir()
+    (bin_ / "lac").write_text("#!/bin/sh\n" + stand_in)
+    (bin_ / "lac").chmod(0o755)
+    (sweep / "spec.toml").write_text(spec)
+    env = {**os.environ, "PATH": f"{bin_}:{os.environ['PATH']}", "LAC_RESULTS_REPO": str(repo)}
+    env.pop("LAC_ZOO_DIR", None)
+    return repo, sweep, env
+
+
 def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_path):
     """docs/sweeps/harvest.sh end to end, with a stand-in `lac` that records what it was asked to export and card."""
-    repo, sweep, bin_ = tmp_path / "repo", tmp_path / "sweep", tmp_path / "bin"
-    repo.mkdir()
-    bin_.mkdir()
     # the stand-in's export writes the artifact (a second pass exports nothing again); its zoo add writes no card
-    (bin_ / "lac").write_text(
-        f'#!/bin/sh\necho "$@" >> {tmp_path}/carded\n[ "$1" = export ] && touch "$2/policy.onnx"\nexit 0\n'
+    repo, sweep, env = _harvest_setup(
+        tmp_path,
+        f'echo "$@" >> {tmp_path}/carded\n[ "$1" = export ] && touch "$2/policy.onnx"\nexit 0\n',
+        'name = "z"\nseeds = [0, 1]\n[zoo_seed]\nlac-s = 1\nidql = false\n',
     )
-    (bin_ / "lac").chmod(0o755)
-    sweep.mkdir()
-    (sweep / "spec.toml").write_text('name = "z"\nseeds = [0, 1]\n[zoo_seed]\nlac-s = 1\nidql = false\n')
     _finished_run(sweep, "scene-task1-lac-s-s0", "lac-s", 0)  # not the spec's zoo seed for lac-s
     _finished_run(sweep, "scene-task1-lac-s-s1", "lac-s", 1)  # the zoo seed; its entry was carded at 40 steps
     td3bc = _finished_run(sweep, "scene-task1-td3bc-s0", "td3bc", 0)  # the default zoo seed, carded at its steps
@@ -107,8 +117,6 @@ def test_harvest_copies_finished_runs_and_cards_the_zoo_seed_of_each_preset(tmp_
     for name, step in (("scene-task1/lac-s", 40), ("scene-task1/td3bc", 200)):
         (zoo / name).mkdir(parents=True)
         (zoo / name / "card.json").write_text(json.dumps({"training_step": step}))
-    env = {**os.environ, "PATH": f"{bin_}:{os.environ['PATH']}", "LAC_RESULTS_REPO": str(repo)}
-    env.pop("LAC_ZOO_DIR", None)
     harvest = ROOT / "docs" / "sweeps" / "harvest.sh"
     for _ in range(2):  # idempotent: the second pass copies nothing again
         r = subprocess.run(["bash", str(harvest), str(sweep), "pre", "--zoo"], env=env, capture_output=True, text=True)
@@ -177,16 +185,12 @@ def test_a_harvest_killed_mid_copy_leaves_no_half_copy_and_the_next_pass_copies_
 def test_harvest_exports_again_after_a_newer_checkpoint_and_goes_on_past_a_failed_export(tmp_path):
     """An artifact older than the run's last checkpoint (a run continued past an earlier export) is exported again;
     an export that fails is reported and the harvest goes on to the next run, which it exports."""
-    repo, sweep, bin_ = tmp_path / "repo", tmp_path / "sweep", tmp_path / "bin"
-    repo.mkdir()
-    bin_.mkdir()
     # the stand-in export fails for the run named "broken" and writes the artifact for the others
-    (bin_ / "lac").write_text(
-        f'#!/bin/sh\necho "$@" >> {tmp_path}/asked\ncase "$2" in *broken*) exit 1 ;; esac\ntouch "$2/policy.onnx"\n'
+    repo, sweep, env = _harvest_setup(
+        tmp_path,
+        f'echo "$@" >> {tmp_path}/asked\ncase "$2" in *broken*) exit 1 ;; esac\ntouch "$2/policy.onnx"\n',
+        'name = "z"\nseeds = [0]\n',
     )
-    (bin_ / "lac").chmod(0o755)
-    sweep.mkdir()
-    (sweep / "spec.toml").write_text('name = "z"\nseeds = [0]\n')
     broken = _finished_run(sweep, "scene-task1-broken-s0", "lac-s", 0)
     current = _finished_run(sweep, "scene-task1-current-s0", "lac-s", 0)
     stale = _finished_run(sweep, "scene-task1-stale-s0", "lac-s", 0)
@@ -196,7 +200,6 @@ def test_harvest_exports_again_after_a_newer_checkpoint_and_goes_on_past_a_faile
         (run / first).write_bytes(b"old")
         os.utime(run / first, (1_000_000, 1_000_000))
         (run / then).write_bytes(b"new")
-    env = {**os.environ, "PATH": f"{bin_}:{os.environ['PATH']}", "LAC_RESULTS_REPO": str(repo)}
     r = subprocess.run(["bash", str(ROOT / "docs/sweeps/harvest.sh"), str(sweep), "pre"], env=env, capture_output=True,
                        text=True)  # fmt: skip
     assert r.returncode == 0 and f"could not export {broken}" in r.stderr
