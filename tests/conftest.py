@@ -1,4 +1,6 @@
 import atexit
+import fcntl
+import json
 import os
 import shutil
 import tempfile
@@ -51,24 +53,69 @@ def config_from_command(cmd: str):
     return config_from_args(build_parser().parse_args(shlex.split(cmd)[1:]))
 
 
+def _encode(value):
+    if isinstance(value, os.PathLike):
+        return {"__path__": os.fspath(value)}
+    if isinstance(value, dict):
+        return {k: _encode(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_encode(v) for v in value]
+    return value
+
+
+def _decode(value):
+    from pathlib import Path
+
+    if isinstance(value, dict):
+        return Path(value["__path__"]) if set(value) == {"__path__"} else {k: _decode(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_decode(v) for v in value]
+    return value
+
+
+def built_once(tmp_path_factory, name, build):
+    """A session fixture's value built once for the whole test session, not once per xdist worker: the first
+    worker to ask builds it (``build(directory)``, in a directory of the session's) under a lock, the others wait
+    for it and read its record (JSON; paths come back as Paths, tuples as lists, on every worker alike). Tests
+    only read what such a fixture built."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the workers' common directory
+    record = base / f"shared-{name}.json"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes, also if this worker dies
+        if not record.exists():
+            directory = base / f"shared-{name}"
+            if directory.exists():  # a build that failed part-way: start again
+                shutil.rmtree(directory)
+            directory.mkdir()
+            record.write_text(json.dumps(_encode(build(directory))))
+        return _decode(json.loads(record.read_text()))
+
+
 @pytest.fixture(scope="session")
 def tiny_data_dir(tmp_path_factory):
     """A few short puzzle-3x3 episodes generated with OGBench's oracles (shared by the session)."""
     from lac.data.generate import generate
 
-    d = tmp_path_factory.mktemp("ogbench-data")
-    generate(TINY_DATASET, d, progress=False, **TINY)
-    return d
+    def build(d):
+        generate(TINY_DATASET, d, progress=False, **TINY)
+        return d
+
+    return built_once(tmp_path_factory, "ogbench-data", build)
 
 
 @pytest.fixture(scope="session")
 def exported_runs(tiny_data_dir, tmp_path_factory):
     """Two runs trained a few steps on tiny data, with LAC-S- and LAC-L-shaped actors, exported to both formats."""
+    return built_once(tmp_path_factory, "runs", lambda root: _exported_runs(tiny_data_dir, root))
+
+
+def _exported_runs(tiny_data_dir, root):
     from lac.config import make_config
     from lac.export.artifact import export_policy
     from lac.run.train import train
 
-    root = tmp_path_factory.mktemp("runs")
     out = {}
     for name, hidden in (("lac-s", (256, 256)), ("lac-l", (512, 512, 512, 512))):
         cfg = make_config(
@@ -94,10 +141,13 @@ def exported_runs(tiny_data_dir, tmp_path_factory):
 @pytest.fixture(scope="session")
 def c_exports(exported_runs, tmp_path_factory):
     """The LAC-S run's actor as C: float32 and int8 (gate of one episode), in a directory of their own."""
+    return built_once(tmp_path_factory, "c-actor", lambda d: _c_exports(exported_runs, d))
+
+
+def _c_exports(exported_runs, d):
     from lac.export.c_export import export_c
     from lac.export.gate import ExportOptions
 
-    d = tmp_path_factory.mktemp("c-actor")
     run_dir = exported_runs["lac-s"]["run_dir"]
     f, fmeta = export_c(run_dir, out=d / "policy.c")
     q, qmeta = export_c(run_dir, out=d / "policy.int8.c", options=ExportOptions(quantize="int8", gate_episodes=1))
@@ -108,6 +158,10 @@ def c_exports(exported_runs, tmp_path_factory):
 def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
     """Every kind of artifact the runtime serves: float/int8 x ONNX/TFLite (LAC-S), a generative family's
     ONNX and TFLite (FQL), and the C actor (float32 and int8) on the native backend."""
+    return built_once(tmp_path_factory, "kinds", lambda d: _artifact_kinds(exported_runs, c_exports, tiny_data_dir, d))
+
+
+def _artifact_kinds(exported_runs, c_exports, tiny_data_dir, d):
     from lac.config import make_config
     from lac.export.artifact import export_policy
     from lac.export.gate import ExportOptions
@@ -115,7 +169,6 @@ def artifact_kinds(exported_runs, c_exports, tiny_data_dir, tmp_path_factory):
 
     run_dir = exported_runs["lac-s"]["run_dir"]
     out = {"onnx": exported_runs["lac-s"]["onnx"], "tflite": exported_runs["lac-s"]["tflite"]}
-    d = tmp_path_factory.mktemp("kinds")
     for fmt in ("onnx", "tflite"):
         out[f"int8-{fmt}"], _ = export_policy(
             run_dir, fmt, out=d / f"policy.int8.{fmt}", options=ExportOptions(quantize="int8", gate_episodes=1)

@@ -1,5 +1,8 @@
 """int8 artifacts: quantized with the run's own observations, gated by success against the float artifact."""
 
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -19,8 +22,9 @@ def jax_actor(run_dir):
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "tflite"])
-def test_int8_export_records_its_error_and_gate(exported_runs, fmt):
-    run_dir = exported_runs["lac-s"]["run_dir"]
+def test_int8_export_records_its_error_and_gate(exported_runs, fmt, tmp_path):
+    # a copy: the export writes beside the checkpoints, and the session's runs are only read
+    run_dir = Path(shutil.copytree(exported_runs["lac-s"]["run_dir"], tmp_path / "run"))
     path, meta = export_policy(run_dir, fmt, options=ExportOptions(quantize="int8", gate_episodes=2))
     assert path.name == f"policy.int8.{fmt}"
     q = meta["quantization"]

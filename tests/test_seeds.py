@@ -47,7 +47,9 @@ def test_vmapped_seeds_match_their_single_seed_runs_and_each_is_a_standard_run(t
     summaries = train_seeds(cfg, [0, 1], dirs, **quiet)
     assert [s["seed"] for s in summaries] == [0, 1] and all(s["steps"] == 20 for s in summaries)
     # 8 steps of every seed per call (where 8 fit): the vmapped seeds of one step per call, bit for bit at this size
-    train_seeds(dataclasses.replace(cfg, updates_per_call=8), [0, 1], [tmp_path / "k8-0", tmp_path / "k8-1"], **quiet)
+    # (not evaluated: the evaluation reads the state and changes none of it)
+    k8 = dataclasses.replace(cfg, updates_per_call=8, eval_episodes=0)
+    train_seeds(k8, [0, 1], [tmp_path / "k8-0", tmp_path / "k8-1"], **quiet)
     for s in (0, 1):
         _, a, _, _ = restore(tmp_path / f"k8-{s}", make_env=False)
         _, b, _, _ = restore(tmp_path / f"v{s}", make_env=False)

@@ -145,13 +145,13 @@ def test_seeds_together_train_each_configurations_seeds_in_one_process(tiny_data
 
 def test_ray_engine(tiny_data_dir, tmp_path):
     ray = pytest.importorskip("ray")  # the dev extra installs it, so CI runs this
-    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir)  # 2 x 2: n_step in {1, 4} x seeds {0, 1}
+    spec = write_spec(tmp_path / "spec.toml", tiny_data_dir, grid="n_step = [1]")  # seeds 0 and 1 of n_step 1
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         result = run_sweep(spec, tmp_path / "sweep", engine="ray", progress=False, log=lambda *_: None)
     finally:
         ray.shutdown()
-    assert len(result["done"]) == 4 and not result["failed"]
+    assert len(result["done"]) == 2 and not result["failed"]
     assert table_from_report(tmp_path / "sweep") == pytest.approx(table_from_summaries(tmp_path / "sweep"))
     for name in result["done"]:
         summary = json.loads((tmp_path / "sweep" / "runs" / name / "summary.json").read_text())

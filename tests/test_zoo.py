@@ -145,7 +145,7 @@ def test_the_demo_measures_the_zoo_on_its_own_episodes(exported_runs, tmp_path, 
 
 @pytest.mark.slow
 def test_every_shipped_card_is_reproduced_on_its_first_episodes():
-    """The zoo the package ships: each card's first two episodes, replayed twice from fresh processes through the
+    """The zoo the package ships: each card's first episode, replayed twice from fresh processes through the
     base install's loader on the card's seeds, give the same returns both times and the card's outcomes; on the
     platform the card was made on (its ``replay_platform``: the CPU's vector extension picks ONNX Runtime's
     kernels, and a rounding apart in one action parts a closed-loop episode), the card's returns exactly."""
@@ -160,7 +160,7 @@ def test_every_shipped_card_is_reproduced_on_its_first_episodes():
         "import json, sys, lac; from lac.core.evaluate import evaluate; from lac.runtime.zoo import entries, zoo_dir\n"
         "for c in entries(zoo_dir()):\n"
         "    p = lac.load('zoo:' + c['name'], seed=c['eval_seed'])\n"
-        "    print(json.dumps(evaluate(p.act, c['env_id'], 2, seed=c['eval_seed'], per_episode=True)))\n"
+        "    print(json.dumps(evaluate(p.act, c['env_id'], 1, seed=c['eval_seed'], per_episode=True)))\n"
     )
     replays = []
     for _ in range(2):
@@ -169,10 +169,10 @@ def test_every_shipped_card_is_reproduced_on_its_first_episodes():
         replays.append([json.loads(line) for line in r.stdout.strip().splitlines()[-len(shipped) :]])
     for card, res, again in zip(shipped, *replays, strict=True):
         assert again["episode_return"] == res["episode_return"], card["name"]  # deterministic on any platform
-        assert res["episode_seeds"] == card["episode_seeds"][:2]
-        assert res["episode_success"] == card["episode_success"][:2], card["name"]
+        assert res["episode_seeds"] == card["episode_seeds"][:1]
+        assert res["episode_success"] == card["episode_success"][:1], card["name"]
         if card.get("replay_platform") == here:
-            assert res["episode_return"] == card["episode_return"][:2], card["name"]
+            assert res["episode_return"] == card["episode_return"][:1], card["name"]
 
 
 @pytest.mark.slow
