@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import TINY, TINY_DATASET
 
-from lac.data.generate import GenerationError, generate, provenance_path
+from lac.data.generate import GenerationError, _cpu_tables, avx512_targets, generate, provenance_path
 from lac.data.loading import DatasetError, check_file, load_singletask
 from lac.data.names import UnknownDatasetError, dataset_files, parse
 
@@ -34,6 +34,34 @@ def test_generated_dataset_loads_as_singletask_with_ogbench_rewards(tiny_data_di
 
 def test_generation_is_deterministic_and_independent_of_workers(tmp_path, tiny_data_dir):
     generate(TINY_DATASET, tmp_path, **{**TINY, "workers": 1}, progress=False)
+    a = np.load(dataset_files(parse(TINY_DATASET), tmp_path)[0], allow_pickle=False)
+    b = np.load(dataset_files(parse(TINY_DATASET), tiny_data_dir)[0], allow_pickle=False)
+    for k in ("observations", "actions", "qpos", "button_states"):
+        np.testing.assert_array_equal(a[k], b[k])
+
+
+def test_avx512_targets_are_numpys_kernels_past_avx2_that_this_cpu_uses():
+    numpy2 = ["X86_V3", "X86_V4", "AVX512_ICL", "AVX512_SPR"]
+    assert avx512_targets(numpy2, {"X86_V3": True, "X86_V4": True, "AVX512_ICL": True}) == ["X86_V4", "AVX512_ICL"]
+    assert avx512_targets(numpy2, {"X86_V3": True, "X86_V4": False}) == []  # a CPU without AVX-512
+    numpy1 = ["SSE41", "AVX2", "FMA3", "AVX512F", "AVX512_SKX"]
+    assert avx512_targets(numpy1, dict.fromkeys(numpy1, True)) == ["AVX512F", "AVX512_SKX"]
+
+
+def test_generation_writes_the_same_bytes_with_and_without_avx512(tmp_path, tiny_data_dir):
+    """A generator whose numpy has no AVX-512 kernels (NPY_DISABLE_CPU_FEATURES set before its import) writes what
+    this one wrote, whose numpy may have them: the workers hold numpy at AVX2 either way. On a CPU with AVX-512 the
+    oracles' data differs without that hold (puzzle-3x3's tiny dataset did, on an AMD EPYC of family 26)."""
+    off = " ".join(avx512_targets(*_cpu_tables()))
+    call = f"generate({TINY_DATASET!r}, {str(tmp_path)!r}, **{TINY!r}, progress=False)"
+    code = f"from lac.data.generate import generate; {call}"
+    env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": off}
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True, timeout=600)
+    for d in (tmp_path, tiny_data_dir):
+        prov = json.loads(provenance_path(dataset_files(parse(TINY_DATASET), d)[0]).read_text())
+        assert prov["numpy_simd_in_workers"], "the workers' SIMD targets are recorded"
+        for targets in prov["numpy_simd_in_workers"]:
+            assert not [t for t in targets if t == "X86_V4" or t.startswith("AVX512")], targets
     a = np.load(dataset_files(parse(TINY_DATASET), tmp_path)[0], allow_pickle=False)
     b = np.load(dataset_files(parse(TINY_DATASET), tiny_data_dir)[0], allow_pickle=False)
     for k in ("observations", "actions", "qpos", "button_states"):

@@ -8,9 +8,11 @@ episodes of 1001 steps, and scene's health check (a cube must stay visible unles
 Robustness: every episode is written to its own shard file through a temporary name and an atomic
 ``os.replace``; a rerun skips the shards that exist (resume), and the final ``.npz`` files are
 assembled the same way, so no half-written file is ever taken as a dataset. Each episode is seeded
-from ``(seed, episode index, attempt)``, so the result does not depend on the number of workers or
-on interruptions. One process generates a dataset at a time (a lock file beside it): another that asks
-for it meanwhile waits, then uses the files; the workers die with the process that started them.
+from ``(seed, episode index, attempt)``, so the result depends neither on the number of workers nor on
+interruptions, nor on whether the CPU has AVX-512: the workers hold numpy's SIMD kernels at AVX2 (numpy's
+AVX-512 kernels round some ufuncs differently, and an oracle's trajectory parts after one such rounding).
+One process generates a dataset at a time (a lock file beside it): another that asks for it meanwhile
+waits, then uses the files; the workers die with the process that started them.
 """
 
 from __future__ import annotations
@@ -173,11 +175,36 @@ def _shard_ok(path: Path) -> bool:
         return False
 
 
-def _worker(env_name: str, recipe: Recipe, seed: int, episode: int, shard_dir: str) -> int:
+def _worker(env_name: str, recipe: Recipe, seed: int, episode: int, shard_dir: str) -> list[str]:
+    """One episode's shard; returns the numpy SIMD targets this worker dispatches to (the provenance records them)."""
     warnings.filterwarnings("ignore")
     data = run_episode(env_name, recipe, seed, episode)
     atomic_savez(Path(shard_dir) / f"episode_{episode:06d}.npz", data, compressed=False)
-    return episode
+    return numpy_simd()
+
+
+def _cpu_tables() -> tuple[list[str], dict[str, bool]]:
+    """numpy's compiled dispatch targets and the features it found on (and did not disable for) this CPU."""
+    import importlib
+
+    try:
+        m = importlib.import_module("numpy._core._multiarray_umath")  # numpy 2
+    except ImportError:  # pragma: no cover - numpy 1.26
+        m = importlib.import_module("numpy.core._multiarray_umath")
+    return list(m.__cpu_dispatch__), dict(m.__cpu_features__)
+
+
+def numpy_simd() -> list[str]:
+    """The SIMD targets numpy dispatches to in this process (compiled in, found on the CPU, not disabled)."""
+    dispatch, features = _cpu_tables()
+    return [t for t in dispatch if features.get(t)]
+
+
+def avx512_targets(dispatch: list[str], features: dict[str, bool]) -> list[str]:
+    """The dispatch targets past AVX2 that this process uses (numpy 2's X86_V4 and AVX512_*, numpy 1's AVX512F,
+    AVX512_SKX, ...): what ``NPY_DISABLE_CPU_FEATURES`` turns off so the oracles' data is the same bytes with or
+    without AVX-512."""
+    return [t for t in dispatch if features.get(t) and (t == "X86_V4" or t.startswith("AVX512"))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -292,8 +319,7 @@ def _generate_locked(
     todo = [e for e in range(total) if not _shard_ok(shard_dir / f"episode_{e:06d}.npz")]
 
     t0 = time.time()
-    if todo:
-        _run_workers(name, recipe, seed, workers, shard_dir, todo, total, progress, train_path.stem)
+    simd = _run_workers(name, recipe, seed, workers, shard_dir, todo, total, progress, train_path.stem) if todo else []
     gen_seconds = time.time() - t0
 
     def assemble(episode_ids: range) -> dict[str, np.ndarray]:
@@ -326,6 +352,9 @@ def _generate_locked(
         "recipe_version": RECIPE_VERSION,
         "collection_env": name.collection_env_id,
         "workers": workers,
+        "numpy_version": np.__version__,
+        # the SIMD kernels this run's workers used (AVX-512 held off: the same bytes on a CPU with or without it)
+        "numpy_simd_in_workers": [list(t) for t in simd],
         "generation_seconds_this_run": round(gen_seconds, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "files": {
@@ -341,32 +370,46 @@ def _generate_locked(
 def _run_workers(
     name: DatasetName, recipe: Recipe, seed: int, workers: int, shard_dir: Path, todo: list[int], total: int,
     progress: bool, label: str,
-) -> None:  # fmt: skip
-    """The episodes ``todo``, each a shard written by one of ``workers`` processes, with a bar over all ``total``."""
+) -> list[tuple[str, ...]]:  # fmt: skip
+    """The episodes ``todo``, each a shard written by one of ``workers`` processes, with a bar over all ``total``;
+    returns the numpy SIMD targets the workers dispatched to (one tuple per distinct set: one where all agree)."""
     bar = None
     if progress:
         from tqdm import tqdm  # (the train extra's)
 
         bar = tqdm(total=total, initial=total - len(todo), desc=f"generate {label}", unit="ep")
-    # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX
-    # (multithreaded) has been imported, spawn is the safe choice.
-    ctx = mp.get_context("spawn" if "jax" in sys.modules else "fork")
-    with ProcessPoolExecutor(
-        max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
-    ) as pool:
-        futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
-        try:
-            for fut in as_completed(futures):
-                fut.result()
-                if bar is not None:
-                    bar.update(1)
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
+    # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX (multithreaded) has
+    # been imported, spawn is the safe choice, and where this process's numpy uses AVX-512 kernels, spawned workers
+    # are the only ones that can start without them (numpy reads NPY_DISABLE_CPU_FEATURES once, at its import).
+    off = avx512_targets(*_cpu_tables())
+    ctx = mp.get_context("spawn" if off or "jax" in sys.modules else "fork")
+    before = os.environ.get("NPY_DISABLE_CPU_FEATURES")
+    if off:
+        os.environ["NPY_DISABLE_CPU_FEATURES"] = " ".join(([before] if before else []) + off)
+    simd: set[tuple[str, ...]] = set()
+    try:
+        with ProcessPoolExecutor(
+            max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
+        ) as pool:
+            futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
+            try:
+                for fut in as_completed(futures):
+                    simd.add(tuple(fut.result()))
+                    if bar is not None:
+                        bar.update(1)
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+    finally:
+        if bar is not None:
+            bar.close()
+        if off:  # the caller's environment as it was
+            if before is None:
+                os.environ.pop("NPY_DISABLE_CPU_FEATURES", None)
+            else:
+                os.environ["NPY_DISABLE_CPU_FEATURES"] = before
+    return sorted(simd)
 
 
 def _dist_version(dist: str) -> str | None:
