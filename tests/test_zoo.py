@@ -147,14 +147,15 @@ def test_the_demo_measures_the_zoo_on_its_own_episodes(exported_runs, tmp_path, 
 def test_every_shipped_card_is_reproduced_on_its_first_episodes():
     """The zoo the package ships: each card's first episode, replayed twice from fresh processes through the
     base install's loader on the card's seeds, give the same returns both times and the card's outcomes; on the
-    platform the card was made on (its ``replay_platform``: the CPU's vector extension picks ONNX Runtime's
-    kernels, and a rounding apart in one action parts a closed-loop episode), the card's returns exactly."""
+    platform the card was made on (its ``replay_platform``: the CPU's family and model and its vector extension pick
+    ONNX Runtime's and MuJoCo's kernels, and a rounding apart in one action parts a closed-loop episode), the card's
+    returns exactly."""
     from lac.runtime.zoo import entries, replay_platform, zoo_dir
 
     shipped = entries(zoo_dir())
     assert shipped, "the package ships at least one zoo entry"
     here = replay_platform()
-    assert here["machine"] and here["onnxruntime"] and here["mujoco"]
+    assert here["machine"] and here["cpu"] and here["onnxruntime"] and here["mujoco"]
     env = {k: v for k, v in __import__("os").environ.items() if k != "LAC_ZOO_DIR"}
     code = (
         "import json, sys, lac; from lac.core.evaluate import evaluate; from lac.runtime.zoo import entries, zoo_dir\n"

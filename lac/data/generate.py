@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import fcntl
 import hashlib
+import importlib
 import json
 import multiprocessing as mp
 import os
@@ -185,8 +186,6 @@ def _worker(env_name: str, recipe: Recipe, seed: int, episode: int, shard_dir: s
 
 def _cpu_tables() -> tuple[list[str], dict[str, bool]]:
     """numpy's compiled dispatch targets and the features it found on (and did not disable for) this CPU."""
-    import importlib
-
     try:
         m = importlib.import_module("numpy._core._multiarray_umath")  # numpy 2
     except ImportError:  # pragma: no cover - numpy 1.26

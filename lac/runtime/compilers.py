@@ -162,6 +162,28 @@ def cpu_model_and_flags() -> tuple[str, str]:
     return model, flags
 
 
+def cpu_identity() -> str | None:
+    """This CPU's vendor, family and model as /proc/cpuinfo gives them (``AuthenticAMD family 26 model 2``), or its
+    model name where it has no family (None where it says nothing)."""
+    fields: dict[str, str] = {}
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                key, _, value = line.partition(":")
+                key = key.strip()
+                if key in ("vendor_id", "cpu family", "model", "model name", "CPU implementer", "CPU part"):
+                    fields.setdefault(key, value.strip())
+                elif not line.strip() and fields:
+                    break  # the first processor's block is enough
+    except OSError:
+        return None
+    if "cpu family" in fields:
+        return f"{fields.get('vendor_id', '?')} family {fields['cpu family']} model {fields.get('model', '?')}"
+    if "CPU part" in fields:  # Arm
+        return f"implementer {fields.get('CPU implementer', '?')} part {fields['CPU part']}"
+    return fields.get("model name")
+
+
 def cpu_fingerprint() -> str:
     """This CPU's model and feature flags (a digest), what ``-march=native`` code depends on."""
     model, flags = cpu_model_and_flags()

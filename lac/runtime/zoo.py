@@ -16,7 +16,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
-from lac.runtime.compilers import cpu_model_and_flags
+from lac.runtime.compilers import cpu_identity, cpu_model_and_flags
 from lac.runtime.errors import LoadError
 
 PREFIX = "zoo:"
@@ -42,13 +42,15 @@ def entries(root: Path | None = None) -> list[dict[str, Any]]:
 
 
 def replay_platform() -> dict[str, str | None]:
-    """Where a card's per-episode returns replay exactly: the CPU's architecture and widest vector extension (ONNX
-    Runtime picks its kernels by it) and the inference engine's and simulator's versions. Elsewhere an action can
-    differ by a rounding (1e-7), and a closed-loop episode can part from the card's from there on."""
+    """Where a card's per-episode returns replay exactly: the CPU (its vendor, family and model: ONNX Runtime and
+    MuJoCo pick their kernels by what it has: the puzzle card's first episode, made on one EPYC with AVX-512, parts on
+    another, of family 26), its widest vector extension and the inference engine's and
+    simulator's versions. Elsewhere an action can differ by a rounding (1e-7), and a closed-loop episode can part
+    from the card's from there on."""
 
     flags = set(cpu_model_and_flags()[1].split())
     simd = next((v for v in ("avx512f", "avx2", "avx", "asimd", "neon") if v in flags), None)
-    out: dict[str, str | None] = {"machine": platform.machine(), "simd": simd}
+    out: dict[str, str | None] = {"machine": platform.machine(), "cpu": cpu_identity(), "simd": simd}
     for pkg in ("onnxruntime", "mujoco"):
         try:
             out[pkg] = version(pkg)
