@@ -331,6 +331,7 @@ def _scaling_row(critic, loss, n, layers, seed, score, hidden=(256, 256), done=T
         "actor_hidden": list(hidden),
         "param_counts": {"actor": sum(hidden) * 10, "critic": 1},
         "steps_per_sec": 100.0 / layers,
+        "cpu": "AuthenticAMD family 26 model 2" if layers == 4 else "unrecorded",
     }
 
 
@@ -355,6 +356,9 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     lac = "LAC: residual + LayerNorm, n = 4, categorical"
     assert depth[(lac, 32)]["mean"] == 85.0 and depth[(lac, 32)]["n"] == 2 and depth[(lac, 4)]["n"] == 1
     assert depth[("plain MLP, 1-step MSE (TD3+BC's)", 4)]["steps_per_sec"] == 25.0
+    table = scaling.depth_markdown(rows)  # a rate beside the CPU it was measured on
+    assert f"| {lac} | 4 | 10.0 (one seed: seed 0) | 25.0 | AuthenticAMD family 26 model 2 |" in table
+    assert f"| {lac} | 32 | 85.0 ± 7.1 [80.0, 90.0] (2 seeds) | 3.1 | unrecorded |" in table
     assert all(k[0] != "x" for k in depth) and (lac, 16) not in depth  # the [64]x2 actor is not Figure 3's
     grid = scaling.nstep_points(rows)
     assert grid[(1, 32)]["mean"] == 50.0 and grid[(8, 4)]["mean"] is None  # unfinished: queued
@@ -367,6 +371,16 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert "| [64, 64] | 1,280 | 60.0 (one seed: seed 0) |" in scaling.actor_markdown(rows)
     for draw in (scaling.depth_figure, scaling.nstep_figure, scaling.actor_figure):
         assert draw(rows, tmp_path / f"{draw.__name__}.png").stat().st_size > 10_000
+
+
+def test_a_runs_cpu_is_its_segments_one_cpu_else_mixed_or_unrecorded():
+    from lac.report.runs import _cpu
+
+    one, other = "AuthenticAMD family 25 model 1", "AuthenticAMD family 26 model 2"
+    assert _cpu({"history": [{"cpu": one}, {"cpu": one}]}) == one
+    assert _cpu({"history": [{"cpu": one}, {"cpu": other}]}) == "mixed"
+    assert _cpu({"history": [{"from_step": 0}, {"cpu": one}]}) == "mixed"  # a segment from before the record
+    assert _cpu({"history": [{"from_step": 0}]}) == _cpu({}) == "unrecorded"
 
 
 def test_lac_report_reads_runs_without_importing_jax():

@@ -56,6 +56,9 @@ def test_interrupted_and_resumed_run_is_bit_identical(tmp_path, tiny_data_dir):
     history = json.loads((tmp_path / "part" / "metadata.json").read_text())["history"]
     assert [h["from_step"] for h in history] == [0, 40] and all(h["engine"] is None for h in history)
     assert history[1]["run_dir"] == str((tmp_path / "part").resolve()) and history[1]["host"]
+    from lac.runtime.compilers import cpu_identity
+
+    assert all(h["cpu"] == cpu_identity() for h in history) and history[0]["cpu"]  # whose steps/s the logs hold
 
 
 def test_a_run_records_the_dataset_file_it_trained_on_and_a_resume_on_another_says_so(tmp_path, tiny_data_dir):

@@ -152,9 +152,20 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
             "obs_dim": meta.get("obs_dim"),
             "act_dim": meta.get("act_dim"),
             "steps_per_sec": _median([m["steps_per_sec"] for m in metrics[1:] if m.get("steps_per_sec")]),
+            "cpu": _cpu(meta),
         }
         rows.append(row)
     return rows
+
+
+def _cpu(meta: dict) -> str:
+    """The CPU a run's steps ran on, from its training segments: one name, ``mixed`` where its segments ran on
+    different ones, ``unrecorded`` where none says (runs from before segments recorded it)."""
+    cpus = {seg.get("cpu") for seg in meta.get("history") or []}
+    named = sorted(c for c in cpus if c)
+    if not named:
+        return "unrecorded"
+    return named[0] if len(named) == 1 and None not in cpus else "mixed"
 
 
 def _recorded_config(run_dir: Path) -> Config:

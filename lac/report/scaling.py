@@ -47,6 +47,7 @@ def _points(rows: list[dict], key) -> dict:
             "runs": len(members),
             "seeds": sorted(r["seed"] for r in done),
             "steps_per_sec": sum(rates) / len(rates) if rates else None,
+            "cpus": sorted({r.get("cpu") or "unrecorded" for r in done}),  # whose steps/s those are
         }
     return out
 
@@ -108,14 +109,15 @@ def depth_markdown(rows: list[dict]) -> str:
     out = [
         "Figure 3 shape: score (success %, mean of the last three evaluations) against critic depth (hidden layers; "
         "a residual block is 4), mean ± sample std over seeds [95% bootstrap interval], and a step's cost "
-        "(update steps per second, the runs' logged median, evaluations included).",
+        "(update steps per second, the runs' logged median, evaluations included, on the CPU named beside it: rates "
+        "of two CPUs do not compare).",
         "",
-        "| critic | layers | score | steps/s |",
-        "| --- | ---: | --- | ---: |",
+        "| critic | layers | score | steps/s | CPU |",
+        "| --- | ---: | --- | ---: | --- |",
     ]
     order = list(DEPTH_CRITICS.values())
     for (label, layers), c in sorted(pts.items(), key=lambda kv: (order.index(kv[0][0]), kv[0][1])):
-        out.append(f"| {label} | {layers} | {_text(c)} | {_rate(c)} |")
+        out.append(f"| {label} | {layers} | {_text(c)} | {_rate(c)} | {', '.join(c['cpus'])} |")
     return "\n".join(out) + "\n"
 
 

@@ -25,6 +25,7 @@ from lac.run.errors import DivergenceError, OnlineError, RunDirError
 from lac.run.records import final_return, final_score, plot_curves, truncate_jsonl
 from lac.run.rundir import RunDir, list_checkpoints
 from lac.run.tracking import Trackers
+from lac.runtime.compilers import cpu_identity
 
 
 def training_segment(run_dir: Path, start: int) -> dict:
@@ -39,6 +40,7 @@ def training_segment(run_dir: Path, start: int) -> dict:
         "sweep_id": os.environ.get("LAC_SWEEP_ID") or None,
         "lac_version": __version__,
         "device": str(jax.devices()[0]),
+        "cpu": cpu_identity(),  # a step's cost (steps_per_sec) is this CPU's
         "started_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "source_commit": source_commit(),
     }
