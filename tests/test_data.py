@@ -68,6 +68,21 @@ def test_generation_writes_the_same_bytes_with_and_without_avx512(tmp_path, tiny
         np.testing.assert_array_equal(a[k], b[k])
 
 
+def test_a_script_without_the_main_guard_gets_an_error_not_a_hang(tmp_path):
+    """Spawned workers (after JAX, or on a CPU with AVX-512) run the calling script again: a top-level generate()
+    there would wait on its parent's lock for ever; it stops instead, and the parent says what to do."""
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import jax  # spawned workers on any CPU\n"
+        "from lac.data.generate import generate\n"
+        f"generate({TINY_DATASET!r}, {str(tmp_path / 'data')!r}, episodes=1, val_episodes=1, episode_steps=20,"
+        " workers=1, progress=False)\n"
+    )
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    assert r.returncode != 0
+    assert 'if __name__ == "__main__":' in r.stderr.strip().splitlines()[-1]
+
+
 def test_generation_resumes_after_kill_9(tmp_path, tiny_data_dir):
     """Kill the generator while it writes shards; the rerun finishes and equals an uninterrupted run."""
     code = (

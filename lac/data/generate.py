@@ -29,6 +29,7 @@ import tempfile
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -55,6 +56,15 @@ class Recipe:
     episode_steps: int = 1001
     train_episodes: int = 1000
     val_episodes: int = 100
+
+
+# A spawned worker imports the script that started it (as __mp_main__); a script that calls generate() at its top
+# level would call it again there, and wait on its parent's lock.
+GUARD_HINT = (
+    "generate() was called while one of its worker processes was starting: the script that calls it runs again in "
+    "each spawned worker (workers are spawned after JAX is imported, and on a CPU with AVX-512, to hold numpy at "
+    'AVX2). Put the call under `if __name__ == "__main__":`.'
+)
 
 
 class GenerationError(UserError, RuntimeError):
@@ -241,6 +251,8 @@ def generate(
     name (``puzzle-3x3-play-10m-v0``) generates each missing shard in turn, shard ``i`` with seed ``seed + i``, so
     an interrupted generation resumes at the shard (and episode) it reached.
     """
+    if getattr(mp.current_process(), "_inheriting", False):  # a spawned worker running its parent's script
+        raise GenerationError(GUARD_HINT)
     name = parse(dataset) if isinstance(dataset, str) else dataset
     if not name.generatable:
         raise GenerationError(unavailable_message(name, data_dir))
@@ -396,6 +408,12 @@ def _run_workers(
                     simd.add(tuple(fut.result()))
                     if bar is not None:
                         bar.update(1)
+            except BrokenProcessPool as e:  # a worker died starting up: most often the missing guard
+                for f in futures:
+                    f.cancel()
+                raise GenerationError(
+                    f"a generation worker died ({e}). If you called generate() from a script: {GUARD_HINT}"
+                ) from e
             except BaseException:
                 for f in futures:
                     f.cancel()
