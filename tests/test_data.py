@@ -48,6 +48,25 @@ def test_avx512_targets_are_numpys_kernels_past_avx2_that_this_cpu_uses():
     assert avx512_targets(numpy1, dict.fromkeys(numpy1, True)) == ["AVX512F", "AVX512_SKX"]
 
 
+def test_the_workers_numpy_hold_goes_through_either_feature_variable_and_is_undone(monkeypatch):
+    from lac.data.generate import _numpy_without
+
+    monkeypatch.delenv("NPY_ENABLE_CPU_FEATURES", raising=False)
+    monkeypatch.setenv("NPY_DISABLE_CPU_FEATURES", "AVX512_SPR")
+    with _numpy_without(["X86_V4", "AVX512_ICL"]):
+        assert os.environ["NPY_DISABLE_CPU_FEATURES"] == "AVX512_SPR X86_V4 AVX512_ICL"
+    assert os.environ["NPY_DISABLE_CPU_FEATURES"] == "AVX512_SPR" and "NPY_ENABLE_CPU_FEATURES" not in os.environ
+    monkeypatch.delenv("NPY_DISABLE_CPU_FEATURES")
+    monkeypatch.setenv("NPY_ENABLE_CPU_FEATURES", "X86_V3,X86_V4 AVX512_ICL")  # numpy refuses both variables at once
+    with pytest.raises(KeyError), _numpy_without(["X86_V4", "AVX512_ICL"]):
+        assert os.environ["NPY_ENABLE_CPU_FEATURES"] == "X86_V3" and "NPY_DISABLE_CPU_FEATURES" not in os.environ
+        raise KeyError("restored on the way out too")
+    assert os.environ["NPY_ENABLE_CPU_FEATURES"] == "X86_V3,X86_V4 AVX512_ICL"
+    assert "NPY_DISABLE_CPU_FEATURES" not in os.environ
+    with _numpy_without([]):  # a CPU without AVX-512: nothing changes
+        assert os.environ["NPY_ENABLE_CPU_FEATURES"] == "X86_V3,X86_V4 AVX512_ICL"
+
+
 def test_generation_writes_the_same_bytes_with_and_without_avx512(tmp_path, tiny_data_dir):
     """A generator whose numpy has no AVX-512 kernels (NPY_DISABLE_CPU_FEATURES set before its import) writes what
     this one wrote, whose numpy may have them: the workers hold numpy at AVX2 either way. On a CPU with AVX-512 the
@@ -78,7 +97,8 @@ def test_a_script_without_the_main_guard_gets_an_error_not_a_hang(tmp_path):
         f"generate({TINY_DATASET!r}, {str(tmp_path / 'data')!r}, episodes=1, val_episodes=1, episode_steps=20,"
         " workers=1, progress=False)\n"
     )
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=300)
+    env = {k: v for k, v in os.environ.items() if k != "LAC_GENERATE_NO_WAIT"}  # (that one would not wait either)
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode != 0
     assert 'if __name__ == "__main__":' in r.stderr.strip().splitlines()[-1]
 

@@ -17,6 +17,7 @@ waits, then uses the files; the workers die with the process that started them.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import importlib
@@ -26,6 +27,7 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -43,6 +45,7 @@ from lac.core.procs import die_with_parent
 from lac.data.names import DOWNLOAD_URL, DatasetName, parse, shard_files
 
 RECIPE_VERSION = 1
+SIMD_HOLD = "numpy at AVX2"  # the workers' numpy kernels (part of the shards' folder name's key)
 SHARD_KEYS = ("observations", "actions", "terminals", "qpos", "qvel", "button_states")
 
 
@@ -321,7 +324,8 @@ def _generate_locked(
     out_dir = train_path.parent
     train_eps, val_eps = recipe.train_episodes, recipe.val_episodes
     # Shards live in a directory keyed by the recipe, so a changed recipe never mixes with old shards.
-    recipe_key = hashlib.sha256(json.dumps([asdict(recipe), seed, RECIPE_VERSION]).encode()).hexdigest()[:12]
+    # (and by the numpy kernels' hold: shards an earlier version wrote with AVX-512 kernels are never mixed in)
+    recipe_key = hashlib.sha256(json.dumps([asdict(recipe), seed, RECIPE_VERSION, SIMD_HOLD]).encode()).hexdigest()[:12]
     shard_dir = out_dir / f".{train_path.stem}.shards-{recipe_key}"
     shard_dir.mkdir(exist_ok=True)
     for stray in shard_dir.glob(".*.tmp"):  # left by a killed worker: never a shard
@@ -330,7 +334,9 @@ def _generate_locked(
     todo = [e for e in range(total) if not _shard_ok(shard_dir / f"episode_{e:06d}.npz")]
 
     t0 = time.time()
-    simd = _run_workers(name, recipe, seed, workers, shard_dir, todo, total, progress, train_path.stem) if todo else []
+    simd = (
+        _run_workers(name, recipe, seed, workers, shard_dir, todo, total, progress, train_path.stem) if todo else None
+    )
     gen_seconds = time.time() - t0
 
     def assemble(episode_ids: range) -> dict[str, np.ndarray]:
@@ -364,8 +370,9 @@ def _generate_locked(
         "collection_env": name.collection_env_id,
         "workers": workers,
         "numpy_version": np.__version__,
-        # the SIMD kernels this run's workers used (AVX-512 held off: the same bytes on a CPU with or without it)
-        "numpy_simd_in_workers": [list(t) for t in simd],
+        # the SIMD kernels this run's workers used (AVX-512 held off: the same bytes on a CPU with or without it);
+        # None where this run found every episode's shard written and started no worker
+        "numpy_simd_in_workers": None if simd is None else [list(t) for t in simd],
         "generation_seconds_this_run": round(gen_seconds, 1),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "files": {
@@ -391,42 +398,68 @@ def _run_workers(
         bar = tqdm(total=total, initial=total - len(todo), desc=f"generate {label}", unit="ep")
     # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX (multithreaded) has
     # been imported, spawn is the safe choice, and where this process's numpy uses AVX-512 kernels, spawned workers
-    # are the only ones that can start without them (numpy reads NPY_DISABLE_CPU_FEATURES once, at its import).
+    # are the only ones that can start without them (numpy reads its CPU-feature variables once, at its import).
     off = avx512_targets(*_cpu_tables())
-    ctx = mp.get_context("spawn" if off or "jax" in sys.modules else "fork")
-    before = os.environ.get("NPY_DISABLE_CPU_FEATURES")
-    if off:
-        os.environ["NPY_DISABLE_CPU_FEATURES"] = " ".join(([before] if before else []) + off)
+    spawn = bool(off) or "jax" in sys.modules
+    ctx = mp.get_context("spawn" if spawn else "fork")
     simd: set[tuple[str, ...]] = set()
-    try:
-        with ProcessPoolExecutor(
-            max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
-        ) as pool:
-            futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
-            try:
-                for fut in as_completed(futures):
-                    simd.add(tuple(fut.result()))
-                    if bar is not None:
-                        bar.update(1)
-            except BrokenProcessPool as e:  # a worker died starting up: most often the missing guard
-                for f in futures:
-                    f.cancel()
-                raise GenerationError(
-                    f"a generation worker died ({e}). If you called generate() from a script: {GUARD_HINT}"
-                ) from e
-            except BaseException:
-                for f in futures:
-                    f.cancel()
-                raise
-    finally:
-        if bar is not None:
-            bar.close()
-        if off:  # the caller's environment as it was
-            if before is None:
-                os.environ.pop("NPY_DISABLE_CPU_FEATURES", None)
-            else:
-                os.environ["NPY_DISABLE_CPU_FEATURES"] = before
+    with _ENV_LOCK, _numpy_without(off):  # (one generation at a time changes the process's environment)
+        try:
+            with ProcessPoolExecutor(
+                max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
+            ) as pool:
+                futures = []
+                try:
+                    futures = [pool.submit(_worker, name.env, recipe, seed, e, str(shard_dir)) for e in todo]
+                    for fut in as_completed(futures):
+                        simd.add(tuple(fut.result()))
+                        if bar is not None:
+                            bar.update(1)
+                except BrokenProcessPool as e:
+                    for f in futures:
+                        f.cancel()
+                    if spawn and not simd:  # no spawned worker ever finished an episode: most often the missing guard
+                        raise GenerationError(
+                            f"the generation workers died before their first episode ({e}). If you called "
+                            f"generate() from a script: {GUARD_HINT}"
+                        ) from e
+                    raise
+                except BaseException:
+                    for f in futures:
+                        f.cancel()
+                    raise
+        finally:
+            if bar is not None:
+                bar.close()
     return sorted(simd)
+
+
+_ENV_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _numpy_without(targets: list[str]):
+    """The process's environment, while processes it starts import numpy without ``targets`` (none: unchanged):
+    added to ``NPY_DISABLE_CPU_FEATURES``, or taken out of ``NPY_ENABLE_CPU_FEATURES`` where the user set that one
+    (numpy refuses both at once); restored afterwards, whatever happens."""
+    if not targets:
+        yield
+        return
+    enable, disable = os.environ.get("NPY_ENABLE_CPU_FEATURES"), os.environ.get("NPY_DISABLE_CPU_FEATURES")
+    try:
+        if enable is not None:
+            os.environ["NPY_ENABLE_CPU_FEATURES"] = " ".join(
+                t for t in enable.replace(",", " ").split() if t not in targets
+            )
+        else:
+            os.environ["NPY_DISABLE_CPU_FEATURES"] = " ".join(([disable] if disable else []) + targets)
+        yield
+    finally:
+        for key, value in (("NPY_ENABLE_CPU_FEATURES", enable), ("NPY_DISABLE_CPU_FEATURES", disable)):
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
 
 
 def _dist_version(dist: str) -> str | None:

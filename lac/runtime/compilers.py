@@ -8,6 +8,7 @@ import ctypes
 import hashlib
 import json
 import os
+import platform
 import re
 import shutil
 import subprocess
@@ -175,13 +176,13 @@ def cpu_identity() -> str | None:
                     fields.setdefault(key, value.strip())
                 elif not line.strip() and fields:
                     break  # the first processor's block is enough
-    except OSError:
-        return None
+    except OSError:  # no /proc (macOS, ...): what the platform module says
+        return platform.processor() or platform.machine() or None
     if "cpu family" in fields:
         return f"{fields.get('vendor_id', '?')} family {fields['cpu family']} model {fields.get('model', '?')}"
     if "CPU part" in fields:  # Arm
         return f"implementer {fields.get('CPU implementer', '?')} part {fields['CPU part']}"
-    return fields.get("model name")
+    return fields.get("model name") or platform.processor() or platform.machine() or None
 
 
 def cpu_fingerprint() -> str:
