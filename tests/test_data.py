@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from conftest import TINY, TINY_DATASET
 
-from lac.data.generate import GenerationError, _cpu_tables, avx512_targets, generate, provenance_path
+from lac.data.generate import GenerationError, generate, provenance_path
 from lac.data.loading import DatasetError, check_file, load_singletask
 from lac.data.names import UnknownDatasetError, dataset_files, parse
+from lac.data.simd import avx512_targets, cpu_tables
 
 
 def test_generated_dataset_loads_as_singletask_with_ogbench_rewards(tiny_data_dir):
@@ -49,21 +50,21 @@ def test_avx512_targets_are_numpys_kernels_past_avx2_that_this_cpu_uses():
 
 
 def test_the_workers_numpy_hold_goes_through_either_feature_variable_and_is_undone(monkeypatch):
-    from lac.data.generate import _numpy_without
+    from lac.data.simd import numpy_without
 
     monkeypatch.delenv("NPY_ENABLE_CPU_FEATURES", raising=False)
     monkeypatch.setenv("NPY_DISABLE_CPU_FEATURES", "AVX512_SPR")
-    with _numpy_without(["X86_V4", "AVX512_ICL"]):
+    with numpy_without(["X86_V4", "AVX512_ICL"]):
         assert os.environ["NPY_DISABLE_CPU_FEATURES"] == "AVX512_SPR X86_V4 AVX512_ICL"
     assert os.environ["NPY_DISABLE_CPU_FEATURES"] == "AVX512_SPR" and "NPY_ENABLE_CPU_FEATURES" not in os.environ
     monkeypatch.delenv("NPY_DISABLE_CPU_FEATURES")
     monkeypatch.setenv("NPY_ENABLE_CPU_FEATURES", "X86_V3,X86_V4 AVX512_ICL")  # numpy refuses both variables at once
-    with pytest.raises(KeyError), _numpy_without(["X86_V4", "AVX512_ICL"]):
+    with pytest.raises(KeyError), numpy_without(["X86_V4", "AVX512_ICL"]):
         assert os.environ["NPY_ENABLE_CPU_FEATURES"] == "X86_V3" and "NPY_DISABLE_CPU_FEATURES" not in os.environ
         raise KeyError("restored on the way out too")
     assert os.environ["NPY_ENABLE_CPU_FEATURES"] == "X86_V3,X86_V4 AVX512_ICL"
     assert "NPY_DISABLE_CPU_FEATURES" not in os.environ
-    with _numpy_without([]):  # a CPU without AVX-512: nothing changes
+    with numpy_without([]):  # a CPU without AVX-512: nothing changes
         assert os.environ["NPY_ENABLE_CPU_FEATURES"] == "X86_V3,X86_V4 AVX512_ICL"
 
 
@@ -71,7 +72,7 @@ def test_generation_writes_the_same_bytes_with_and_without_avx512(tmp_path, tiny
     """A generator whose numpy has no AVX-512 kernels (NPY_DISABLE_CPU_FEATURES set before its import) writes what
     this one wrote, whose numpy may have them: the workers hold numpy at AVX2 either way. On a CPU with AVX-512 the
     oracles' data differs without that hold (puzzle-3x3's tiny dataset did, on an AMD EPYC of family 26)."""
-    off = " ".join(avx512_targets(*_cpu_tables()))
+    off = " ".join(avx512_targets(*cpu_tables()))
     call = f"generate({TINY_DATASET!r}, {str(tmp_path)!r}, **{TINY!r}, progress=False)"
     code = f"from lac.data.generate import generate; {call}"
     env = {**os.environ, "NPY_DISABLE_CPU_FEATURES": off}

@@ -17,17 +17,14 @@ waits, then uses the files; the workers die with the process that started them.
 
 from __future__ import annotations
 
-import contextlib
 import fcntl
 import hashlib
-import importlib
 import json
 import multiprocessing as mp
 import os
 import shutil
 import sys
 import tempfile
-import threading
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -43,6 +40,7 @@ from lac.core.atomic import atomic_savez, atomic_write_text
 from lac.core.errors import UserError
 from lac.core.procs import die_with_parent
 from lac.data.names import DOWNLOAD_URL, DatasetName, parse, shard_files
+from lac.data.simd import ENV_LOCK, avx512_targets, cpu_tables, numpy_simd, numpy_without
 
 RECIPE_VERSION = 1
 SIMD_HOLD = "numpy at AVX2"  # the workers' numpy kernels (part of the shards' folder name's key)
@@ -195,28 +193,6 @@ def _worker(env_name: str, recipe: Recipe, seed: int, episode: int, shard_dir: s
     data = run_episode(env_name, recipe, seed, episode)
     atomic_savez(Path(shard_dir) / f"episode_{episode:06d}.npz", data, compressed=False)
     return numpy_simd()
-
-
-def _cpu_tables() -> tuple[list[str], dict[str, bool]]:
-    """numpy's compiled dispatch targets and the features it found on (and did not disable for) this CPU."""
-    try:
-        m = importlib.import_module("numpy._core._multiarray_umath")  # numpy 2
-    except ImportError:  # pragma: no cover - numpy 1.26
-        m = importlib.import_module("numpy.core._multiarray_umath")
-    return list(m.__cpu_dispatch__), dict(m.__cpu_features__)
-
-
-def numpy_simd() -> list[str]:
-    """The SIMD targets numpy dispatches to in this process (compiled in, found on the CPU, not disabled)."""
-    dispatch, features = _cpu_tables()
-    return [t for t in dispatch if features.get(t)]
-
-
-def avx512_targets(dispatch: list[str], features: dict[str, bool]) -> list[str]:
-    """The dispatch targets past AVX2 that this process uses (numpy 2's X86_V4 and AVX512_*, numpy 1's AVX512F,
-    AVX512_SKX, ...): what ``NPY_DISABLE_CPU_FEATURES`` turns off so the oracles' data is the same bytes with or
-    without AVX-512."""
-    return [t for t in dispatch if features.get(t) and (t == "X86_V4" or t.startswith("AVX512"))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -399,11 +375,11 @@ def _run_workers(
     # fork is cheap and needs no `if __name__ == "__main__"` guard in user scripts; after JAX (multithreaded) has
     # been imported, spawn is the safe choice, and where this process's numpy uses AVX-512 kernels, spawned workers
     # are the only ones that can start without them (numpy reads its CPU-feature variables once, at its import).
-    off = avx512_targets(*_cpu_tables())
+    off = avx512_targets(*cpu_tables())
     spawn = bool(off) or "jax" in sys.modules
     ctx = mp.get_context("spawn" if spawn else "fork")
     simd: set[tuple[str, ...]] = set()
-    with _ENV_LOCK, _numpy_without(off):  # (one generation at a time changes the process's environment)
+    with ENV_LOCK, numpy_without(off):  # (one generation at a time changes the process's environment)
         try:
             with ProcessPoolExecutor(
                 max_workers=max(1, workers), mp_context=ctx, initializer=die_with_parent, initargs=(os.getpid(),)
@@ -432,34 +408,6 @@ def _run_workers(
             if bar is not None:
                 bar.close()
     return sorted(simd)
-
-
-_ENV_LOCK = threading.Lock()
-
-
-@contextlib.contextmanager
-def _numpy_without(targets: list[str]):
-    """The process's environment, while processes it starts import numpy without ``targets`` (none: unchanged):
-    added to ``NPY_DISABLE_CPU_FEATURES``, or taken out of ``NPY_ENABLE_CPU_FEATURES`` where the user set that one
-    (numpy refuses both at once); restored afterwards, whatever happens."""
-    if not targets:
-        yield
-        return
-    enable, disable = os.environ.get("NPY_ENABLE_CPU_FEATURES"), os.environ.get("NPY_DISABLE_CPU_FEATURES")
-    try:
-        if enable is not None:
-            os.environ["NPY_ENABLE_CPU_FEATURES"] = " ".join(
-                t for t in enable.replace(",", " ").split() if t not in targets
-            )
-        else:
-            os.environ["NPY_DISABLE_CPU_FEATURES"] = " ".join(([disable] if disable else []) + targets)
-        yield
-    finally:
-        for key, value in (("NPY_ENABLE_CPU_FEATURES", enable), ("NPY_DISABLE_CPU_FEATURES", disable)):
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
 
 
 def _dist_version(dist: str) -> str | None:

@@ -148,36 +148,33 @@ def header_of(source: bytes) -> str:
     return m.group(1).decode()
 
 
-def cpu_model_and_flags() -> tuple[str, str]:
-    """This CPU's model name and feature flags as /proc/cpuinfo gives them (empty where it has none)."""
-    model = flags = ""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name") and not model:
-                    model = line.split(":", 1)[1].strip()
-                elif line.startswith(("flags", "Features")) and not flags:
-                    flags = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return model, flags
-
-
-def cpu_identity() -> str | None:
-    """This CPU's vendor, family and model as /proc/cpuinfo gives them (``AuthenticAMD family 26 model 2``), or its
-    model name where it has no family (None where it says nothing)."""
+def _cpuinfo() -> dict[str, str] | None:
+    """The first processor's fields of /proc/cpuinfo (None where there is none: macOS, ...)."""
     fields: dict[str, str] = {}
     try:
         with open("/proc/cpuinfo") as f:
             for line in f:
+                if not line.strip():
+                    if fields:
+                        break  # the first processor's block is enough
+                    continue
                 key, _, value = line.partition(":")
-                key = key.strip()
-                if key in ("vendor_id", "cpu family", "model", "model name", "CPU implementer", "CPU part"):
-                    fields.setdefault(key, value.strip())
-                elif not line.strip() and fields:
-                    break  # the first processor's block is enough
-    except OSError:  # no /proc (macOS, ...): what the platform module says
-        return platform.processor() or platform.machine() or None
+                fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        return None
+    return fields
+
+
+def cpu_model_and_flags() -> tuple[str, str]:
+    """This CPU's model name and feature flags as /proc/cpuinfo gives them (empty where it has none)."""
+    fields = _cpuinfo() or {}
+    return fields.get("model name", ""), fields.get("flags") or fields.get("Features", "")
+
+
+def cpu_identity() -> str | None:
+    """This CPU's vendor, family and model as /proc/cpuinfo gives them (``AuthenticAMD family 26 model 2``), an Arm
+    core's implementer and part, else its model name or what the platform module says (None where nothing does)."""
+    fields = _cpuinfo() or {}
     if "cpu family" in fields:
         return f"{fields.get('vendor_id', '?')} family {fields['cpu family']} model {fields.get('model', '?')}"
     if "CPU part" in fields:  # Arm
