@@ -14,7 +14,7 @@ from lac.data.names import parse
 from lac.latency_bench import plot, run_latency
 from lac.report.scaling import actor_points
 from lac.report.sweep import seed_stats
-from lac.runtime.latency import Protocol, onnx_runner, summarize, time_calls
+from lac.runtime.latency import Protocol, onnx_runner, summarize, time_interleaved
 from lac.runtime.zoo import ZooError, resolve
 
 
@@ -82,7 +82,7 @@ def actor_latencies(
     weights); each says which it is."""
     from lac.export import reference_actors as ref  # (JAX: lac.export's package imports it, so only where it is used)
 
-    out = {}
+    calls, sources = {}, {}
     rng = np.random.default_rng(0)
     shapes = {hidden for _, hidden in actor_points(rows)}
     for hidden in sorted(shapes, key=lambda h: [int(x) for x in h.split("x")]):
@@ -100,9 +100,9 @@ def actor_latencies(
             fn, example = ref.build(spec, obs_dim, act_dim, batch=protocol.batch)
             inputs = tuple(rng.normal(size=x.shape).astype(np.float32) for x in example)
             model, source = ref.to_onnx_bytes(fn, inputs), "untrained graph of the same shape"
-        timed = summarize(time_calls(onnx_runner(model, inputs, protocol.threads), protocol), protocol.batch)
-        out[hidden] = {**timed, "source": source}
-    return out
+        calls[hidden], sources[hidden] = onnx_runner(model, inputs, protocol.threads), source
+    seconds = time_interleaved(list(calls.values()), protocol)
+    return {h: {**summarize(s, protocol.batch), "source": sources[h]} for h, s in zip(calls, seconds)}
 
 
 def _zoo_artifact(row: dict) -> Path | None:

@@ -16,7 +16,15 @@ import numpy as np
 import lac
 from lac.core.errors import UserError
 from lac.run.rundir import RunDir
-from lac.runtime.latency import Protocol, machine_info, native_runner, onnx_runner, summarize, tflite_runner, time_calls
+from lac.runtime.latency import (
+    Protocol,
+    machine_info,
+    native_runner,
+    onnx_runner,
+    summarize,
+    tflite_runner,
+    time_interleaved,
+)
 
 BACKENDS = ("onnxruntime", "tflite", "native", "jax")
 FORMAT_BACKEND = {"onnx": "onnxruntime", "tflite": "tflite", "c": "native"}
@@ -240,17 +248,18 @@ def run_latency(
 
         bar = tqdm(total=total, desc="latency", unit="call", dynamic_ncols=True)
     results = []
-    for backend in backends:
+    for backend in backends:  # every graph of a backend in the same interleaved rounds
+        timed = []
         for entry, fn, inputs in jobs:
-            if bar is not None:
-                bar.set_postfix_str(f"{entry['method']} / {backend}")
             call = _make_call(entry, fn, inputs, backend, protocol, ref)
-            if call is None:
-                if bar is not None:
-                    bar.update(protocol.iters)
-                continue
-            seconds = time_calls(call, protocol, progress=bar.update if bar is not None else None)
-            results.append({**entry, "backend": backend, **summarize(seconds, protocol.batch)})
+            if call is not None:
+                timed.append((entry, call))
+            elif bar is not None:
+                bar.update(protocol.iters)
+        if bar is not None:
+            bar.set_postfix_str(f"{len(timed)} graphs / {backend}")
+        seconds = time_interleaved([c for _, c in timed], protocol, bar.update if bar is not None else None)
+        results += [{**e, "backend": backend, **summarize(s, protocol.batch)} for (e, _), s in zip(timed, seconds)]
     if bar is not None:
         bar.close()
     for backend in backends:

@@ -1,3 +1,4 @@
+import itertools
 import json
 import subprocess
 import sys
@@ -7,7 +8,7 @@ import pytest
 
 from lac.export import reference_actors as ref
 from lac.latency_bench import markdown_table, plot, run_latency
-from lac.runtime.latency import Protocol, summarize, time_calls
+from lac.runtime.latency import Protocol, summarize, time_calls, time_interleaved
 
 SMALL = dict(hidden=(64, 64), critic_hidden=(64, 64))
 
@@ -23,6 +24,23 @@ def test_time_calls_and_summary_are_ordered_and_non_negative():
 def test_protocol_is_validated():
     with pytest.raises(ValueError):
         Protocol(iters=0).validate()
+    with pytest.raises(ValueError, match="rounds"):
+        Protocol(iters=5, rounds=6).validate()
+
+
+def test_graphs_of_one_run_are_timed_in_interleaved_rounds():
+    # each graph gets its warm-up and its slice of the timed calls in every round, the graphs taking turns, so that a
+    # change of load during the run falls on all of them; the slices add up to iters for each graph
+    order: list[int] = []
+    calls = [lambda k=k: order.append(k) for k in range(3)]
+    times = time_interleaved(calls, Protocol(warmup=2, iters=7, rounds=3))
+    assert [len(t) for t in times] == [7, 7, 7] and all((t >= 0).all() for t in times)
+    runs = [(k, len(list(g))) for k, g in itertools.groupby(order)]
+    assert [k for k, _ in runs] == [0, 1, 2] * 3  # three rounds, the graphs in turn in each
+    assert [n for _, n in runs] == [2 + 2] * 3 + [2 + 2] * 3 + [2 + 3] * 3  # warm-up + a slice of 2, 2 and 3
+    alone: list[int] = []
+    assert len(time_calls(lambda: alone.append(0), Protocol(warmup=2, iters=7, rounds=3))) == 7
+    assert len(alone) == 2 + 7  # one graph alone is one round: one warm-up
 
 
 @pytest.mark.slow
@@ -71,7 +89,7 @@ def test_harness_json_schema_and_table(exported_runs, tmp_path):
         progress=False,
     )
     json.dumps(doc)  # JSON-able
-    assert doc["protocol"] == {"warmup": 2, "iters": 30, "threads": 1, "batch": 1}
+    assert doc["protocol"] == {"warmup": 2, "iters": 30, "threads": 1, "batch": 1, "rounds": 10}
     assert {"cpu", "cores", "versions"} <= set(doc["machine"]) and "onnxruntime" in doc["machine"]["versions"]
     assert "untrained" in doc["note"]
     methods = [r["method"] for r in doc["results"]]

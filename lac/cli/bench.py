@@ -5,6 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+ROUNDS_HELP = (
+    "time the graphs in this many interleaved rounds, each giving every graph a warm-up and its share of --iters "
+    "in turn (default 10), so a change in load during the run falls on all of them"
+)
+
 
 def add(sub) -> None:
     p = sub.add_parser(
@@ -27,6 +32,7 @@ def add(sub) -> None:
     lat.add_argument("--backend", default="onnxruntime", help="onnxruntime, tflite, native, jax, or all")
     lat.add_argument("--warmup", type=int, default=100)
     lat.add_argument("--iters", type=int, default=10_000)
+    lat.add_argument("--rounds", type=int, default=10, help=ROUNDS_HELP)
     lat.add_argument("--threads", type=int, default=1)
     lat.add_argument("--batch", type=int, default=1)
     lat.add_argument(
@@ -55,6 +61,7 @@ def add(sub) -> None:
     pl.add_argument("--scores", default=None, help="JSON mapping method name to success (%%)")
     pl.add_argument("--warmup", type=int, default=100)
     pl.add_argument("--iters", type=int, default=10_000)
+    pl.add_argument("--rounds", type=int, default=10, help=ROUNDS_HELP)
     pl.add_argument("--json", default=None, metavar="OUT", help="also write the latency measurements")
     pl.add_argument("-o", "--out", required=True)
 
@@ -70,7 +77,10 @@ def run(args) -> int:
             from lac.runtime.latency import Protocol
 
             doc = bench.run_latency(
-                bench.plot_inputs(args.results), "none", ("onnxruntime",), Protocol(args.warmup, args.iters)
+                bench.plot_inputs(args.results),
+                "none",
+                ("onnxruntime",),
+                Protocol(args.warmup, args.iters, rounds=args.rounds),
             )
             print(bench.markdown_table(doc))
             if args.json:
@@ -86,7 +96,7 @@ def run(args) -> int:
         args.policies,
         args.baselines,
         backends,
-        Protocol(args.warmup, args.iters, args.threads, args.batch),
+        Protocol(args.warmup, args.iters, args.threads, args.batch, args.rounds),
         obs_dim=args.obs_dim,
         act_dim=args.act_dim,
         candidates=args.candidates,

@@ -1,5 +1,8 @@
 """The batch-1 latency harness (Appendix B protocol): warm-up, then timed calls, one loop for all graphs.
 
+Graphs compared in one run are timed in interleaved rounds: each round gives every graph a warm-up and its slice of
+the measured calls in turn, so a change in the machine's load during the run falls on all of them alike.
+
 JAX-free: it times ONNX Runtime and LiteRT sessions and the native C actor; the ``lac bench`` command adds
 a JAX runner.
 """
@@ -10,7 +13,7 @@ import os
 import platform
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from importlib.metadata import version
 from typing import Any
 
@@ -26,31 +29,51 @@ class Protocol:
     iters: int = 10_000
     threads: int = 1
     batch: int = 1
+    rounds: int = 10
 
     def validate(self) -> Protocol:
-        if self.warmup < 0 or self.iters < 1 or self.threads < 1 or self.batch < 1:
-            raise ValueError(f"invalid protocol {asdict(self)}: warmup >= 0, iters >= 1, threads >= 1, batch >= 1")
+        if min(self.iters, self.threads, self.batch, self.rounds) < 1 or self.warmup < 0 or self.rounds > self.iters:
+            raise ValueError(
+                f"invalid protocol {asdict(self)}: warmup >= 0, iters >= 1, threads >= 1, batch >= 1, "
+                "1 <= rounds <= iters"
+            )
         return self
+
+
+def time_interleaved(
+    calls: Sequence[Callable[[], object]], protocol: Protocol, progress: Callable[[int], None] | None = None
+) -> list[np.ndarray]:
+    """Per-call wall times in seconds of each of ``calls``, ``protocol.iters`` apiece, measured in
+    ``protocol.rounds`` rounds; in each round every call in turn gets ``protocol.warmup`` untimed calls and its
+    slice of the timed ones."""
+    protocol.validate()
+    slices = np.diff(np.linspace(0, protocol.iters, protocol.rounds + 1).astype(int))
+    chunk = max(1, protocol.iters // 100)
+    clock = time.perf_counter_ns
+    out = [np.empty(protocol.iters, dtype=np.float64) for _ in calls]
+    start = 0
+    for size in slices:
+        for call, times in zip(calls, out):
+            for _ in range(protocol.warmup):
+                call()
+            for i in range(start, start + size):
+                t0 = clock()
+                call()
+                times[i] = clock() - t0
+                if progress is not None and (i + 1) % chunk == 0:
+                    progress(chunk)
+        start += size
+    if progress is not None and protocol.iters % chunk:
+        progress(len(calls) * (protocol.iters % chunk))
+    return [t * 1e-9 for t in out]
 
 
 def time_calls(
     call: Callable[[], object], protocol: Protocol, progress: Callable[[int], None] | None = None
 ) -> np.ndarray:
-    """Per-call wall time in seconds of ``call()`` over ``protocol.iters`` calls after the warm-up."""
-    for _ in range(protocol.warmup):
-        call()
-    out = np.empty(protocol.iters, dtype=np.float64)
-    clock = time.perf_counter_ns
-    chunk = max(1, protocol.iters // 100)
-    for i in range(protocol.iters):
-        t0 = clock()
-        call()
-        out[i] = clock() - t0
-        if progress is not None and (i + 1) % chunk == 0:
-            progress(chunk)
-    if progress is not None and protocol.iters % chunk:
-        progress(protocol.iters % chunk)
-    return out * 1e-9
+    """Per-call wall time in seconds of ``call()`` over ``protocol.iters`` calls after the warm-up (one graph
+    alone: one round)."""
+    return time_interleaved([call], replace(protocol, rounds=1), progress)[0]
 
 
 def summarize(seconds: np.ndarray, batch: int = 1) -> dict:
