@@ -279,18 +279,22 @@ def _zoo_run_episodes(
 
 
 def _zoo_rows(cards: list[dict], results: list[dict], seed: int, iters: int) -> tuple[list[dict], list[Path]]:
-    """One row per card (its episodes' success and its batch-1 latency, timed here one entry at a time) and the
-    videos written."""
+    """One row per card (its episodes' success and its batch-1 latency, the entries timed here in interleaved
+    rounds) and the videos written."""
     import numpy as np
 
     import lac
-    from lac.runtime.latency import Protocol, summarize, time_calls
+    from lac.runtime.latency import Protocol, summarize, time_interleaved
 
-    rows, files = [], []
-    for c, res in zip(cards, results):
+    calls = []
+    for c in cards:
         policy = lac.load(f"zoo:{c['name']}", seed=seed)
         obs = np.zeros(policy.observation_space.shape, np.float32)
-        timed = summarize(time_calls(lambda p=policy, o=obs: p.act(o), Protocol(warmup=min(100, iters), iters=iters)))
+        calls.append(lambda p=policy, o=obs: p.act(o))
+    seconds = time_interleaved(calls, Protocol(warmup=min(100, iters), iters=iters, rounds=min(10, iters)))
+    rows, files = [], []
+    for c, res, sec in zip(cards, results, seconds):
+        timed = summarize(sec)
         rows.append(
             {
                 "name": c["name"],
@@ -315,7 +319,7 @@ def _zoo_table(
 ) -> str:
     lines = [
         f"the zoo's policies, {episodes} episodes from seed {seed} per task, batch-1 latency (onnxruntime, "
-        f"{iters} calls) measured here; the ratio is to zoo:{ref_name}",
+        f"{iters} calls each, the policies taking turns) measured here; the ratio is to zoo:{ref_name}",
         "",
         "| policy | family | steps | success | latency p50 | vs the reference | mean return |",
         "| --- | --- | ---: | ---: | ---: | ---: | ---: |",
