@@ -6,6 +6,7 @@ Reference actors are exported with the same exporter (jax2onnx / jax2tf) as LAC 
 
 from __future__ import annotations
 
+import itertools
 import json
 import tempfile
 import time
@@ -404,19 +405,35 @@ def plot(doc: dict, out: Path, scores: dict | None = None, title: str = "success
     xs = [p[0] for p in points]
     ax.set_xlim(min(xs) / 2.5, max(xs) * 4)  # room for the labels right of the slowest point
     ax.set_ylim(-5, 110)
-    ax.xaxis.set_major_locator(matplotlib.ticker.LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
-    ax.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
-    ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(_latency_tick))
     spread = any(p[2] for p in points)
     ylabel = "success (%): mean, bar ± sample std over seeds" if spread else "success (%)"
     ax.set(xlabel="per-action latency at batch 1 (log scale)", ylabel=ylabel, title=title)
     ax.grid(alpha=0.3)
     fig.tight_layout()
+    latency_ticks(ax)
     _place_labels(ax, [(x, y, label) for x, y, _, label, _ in points])
     out = Path(out)
     fig.savefig(out, dpi=120)
     plt.close(fig)
     return out
+
+
+def latency_ticks(ax) -> None:
+    """A log latency axis's ticks at 1-2-5 per decade, or 1-3, or 1 where the range is too wide for those labels
+    to stand apart, each in the unit that reads best."""
+    import matplotlib.ticker as ticker  # (the train extra)
+
+    ax.xaxis.set_minor_locator(ticker.NullLocator())
+    ax.xaxis.set_major_formatter(ticker.FuncFormatter(_latency_tick))
+    renderer = ax.figure.canvas.get_renderer()
+    lo, hi = ax.get_xlim()
+    for subs in ((1.0, 2.0, 5.0), (1.0, 3.0), (1.0,)):
+        ax.xaxis.set_major_locator(ticker.LogLocator(base=10, subs=subs))
+        ax.figure.canvas.draw()
+        shown = [t for t, x in zip(ax.get_xticklabels(), ax.get_xticks()) if lo <= x <= hi and t.get_text()]
+        boxes = [t.get_window_extent(renderer).expanded(1.2, 1.0) for t in shown]
+        if not any(a.overlaps(b) for a, b in itertools.pairwise(boxes)):
+            return
 
 
 def _latency_tick(ms: float, _pos=None) -> str:

@@ -243,3 +243,29 @@ def test_the_native_backend_times_c_artifacts_and_the_reference_graphs_that_conv
     assert native["LAC (tiny)"]["artifact"] == "c" and native["LAC (tiny)"]["mean_ms"] > 0
     onnx = [r for r in doc["results"] if r["backend"] == "onnxruntime" and "artifact" in r]
     assert [r["artifact"] for r in onnx] == ["onnx"]  # each artifact runs on the engine of its format only
+
+
+@pytest.mark.parametrize(("lo", "hi", "subs_kept"), [(0.004, 0.6, True), (0.0035, 200.0, False)])
+def test_latency_ticks_stand_apart_over_any_range(lo, hi, subs_kept):
+    # Figure 1's x axis: 1-2-5 ticks per decade while their labels fit, fewer once the range is too wide for them
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from lac.latency_bench import latency_ticks
+
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    ax.set_xscale("log")
+    ax.set_xlim(lo, hi)
+    latency_ticks(ax)
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    shown = [(x, t) for x, t in zip(ax.get_xticks(), ax.get_xticklabels()) if lo <= x <= hi and t.get_text()]
+    boxes = [t.get_window_extent(renderer) for _, t in shown]
+    assert len(shown) >= 3
+    assert not any(a.overlaps(b) for a, b in itertools.pairwise(boxes))
+    texts = [t.get_text() for _, t in shown]
+    assert ("20 us" in texts) == subs_kept  # a 2 of 1-2-5 is kept only where the labels fit
+    assert all(t.endswith((" us", " ms")) for t in texts)
+    plt.close(fig)
