@@ -368,7 +368,8 @@ def markdown_table(doc: dict) -> str:
     m = doc["machine"]
     rows.append("")
     rows.append(
-        f"Batch {p['batch']}, {p['warmup']} warm-up + {p['iters']} measured calls, {p['threads']} thread(s); "
+        f"Batch {p['batch']}, {p['warmup']} warm-up + {p['iters']} measured calls ({p.get('rounds', 1)} interleaved "
+        f"round(s)), {p['threads']} thread(s); "
         f"{m['cpu']} ({m['cores']} cores). {doc['note']}"
     )
     return "\n".join(rows) + "\n"

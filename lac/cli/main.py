@@ -240,7 +240,8 @@ def _add_report(sub) -> None:
         metavar="OUT.png",
         help="Figure 1 from the trained policies: each method's score (mean, sample std over seeds) against the "
         "batch-1 latency of its artifact (a run's policy.onnx, else its zoo entry), all timed in one run of the "
-        "harness (100 warm-up + 10,000 calls each); a JSON of the points beside it",
+        "harness (10,000 calls each in 10 interleaved rounds, each with a 100-call warm-up); a JSON of the points "
+        "beside it",
     )
     for flag, what in (
         ("--depth-figure", "Figure 3: success against critic depth, one line per critic (plain MLP and residual "
@@ -339,7 +340,8 @@ def _scaling(args, rows: list[dict]) -> str:
         parts.append(scaling.actor_markdown(rows, latency))
         if timed:
             parts[-1] += (
-                "\nLatency: batch 1, 100 warm-up + 10,000 calls each, one thread, in one run: "
+                "\nLatency: batch 1, 10,000 calls each in 10 interleaved rounds (a 100-call warm-up in each), one "
+                "thread, in one run: "
                 + "; ".join(
                     f"[{k}] {v['source'] if v['source'].startswith('untrained') else 'its artifact'}"
                     for k, v in timed.items()
