@@ -11,7 +11,8 @@ import numpy as np
 from lac.core.atomic import atomic_write_text
 from lac.core.errors import UserError
 from lac.data.names import parse
-from lac.latency_bench import plot, run_latency
+from lac.latency_bench import run_latency
+from lac.latency_plot import plot
 from lac.report.scaling import actor_points
 from lac.report.sweep import seed_stats
 from lac.runtime.latency import Protocol, onnx_runner, summarize, time_interleaved

@@ -6,7 +6,6 @@ Reference actors are exported with the same exporter (jax2onnx / jax2tf) as LAC 
 
 from __future__ import annotations
 
-import itertools
 import json
 import tempfile
 import time
@@ -373,98 +372,3 @@ def markdown_table(doc: dict) -> str:
         f"{m['cpu']} ({m['cores']} cores). {doc['note']}"
     )
     return "\n".join(rows) + "\n"
-
-
-def plot(doc: dict, out: Path, scores: dict | None = None, title: str = "success vs latency") -> Path:
-    """Success versus per-action latency (Figure 1): one point per method that has a score, with its spread over
-    seeds (``score_std``, a vertical bar) where it has one; labels placed where they overlap no other label."""
-    import matplotlib  # (the train extra)
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # (the train extra)
-
-    scores = dict(scores or {})
-    points = []
-    backends = sorted({r["backend"] for r in doc["results"]})
-    for r in doc["results"]:
-        score = r.get("score", scores.get(r["method"]))
-        if score is not None:
-            label = r["method"] if len(backends) == 1 else f"{r['method']} ({r['backend']})"
-            points.append((r["mean_ms"], score, r.get("score_std"), label, r["method"].startswith("LAC")))
-    if not points:
-        raise UserError(
-            'no method has a score: pass --scores SCORES.json ({"METHOD": success_percent, ...}) '
-            "or measure artifacts from run directories that have summary.json"
-        )
-    fig, ax = plt.subplots(figsize=(7, 4.6))
-    for x, y, err, _, lac_point in points:
-        color = "tab:red" if lac_point else "tab:blue"
-        if err:
-            ax.errorbar(x, y, yerr=err, fmt="none", ecolor=color, alpha=0.5, capsize=3)
-        ax.scatter(x, y, s=90 if lac_point else 50, marker="*" if lac_point else "o", color=color, zorder=3)
-    ax.set_xscale("log")
-    xs = [p[0] for p in points]
-    ax.set_xlim(min(xs) / 2.5, max(xs) * 4)  # room for the labels right of the slowest point
-    ax.set_ylim(-5, 110)
-    spread = any(p[2] for p in points)
-    ylabel = "success (%): mean, bar ± sample std over seeds" if spread else "success (%)"
-    ax.set(xlabel="per-action latency at batch 1 (log scale)", ylabel=ylabel, title=title)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    latency_ticks(ax)
-    _place_labels(ax, [(x, y, label) for x, y, _, label, _ in points])
-    out = Path(out)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
-
-
-def latency_ticks(ax) -> None:
-    """A log latency axis's ticks at 1-2-5 per decade, or 1-3, or 1 where the range is too wide for those labels
-    to stand apart, each in the unit that reads best."""
-    import matplotlib.ticker as ticker  # (the train extra)
-
-    ax.xaxis.set_minor_locator(ticker.NullLocator())
-    ax.xaxis.set_major_formatter(ticker.FuncFormatter(_latency_tick))
-    renderer = ax.figure.canvas.get_renderer()
-    lo, hi = ax.get_xlim()
-    for subs in ((1.0, 2.0, 5.0), (1.0, 3.0), (1.0,)):
-        ax.xaxis.set_major_locator(ticker.LogLocator(base=10, subs=subs))
-        ax.figure.canvas.draw()
-        shown = [t for t, x in zip(ax.get_xticklabels(), ax.get_xticks()) if lo <= x <= hi and t.get_text()]
-        boxes = [t.get_window_extent(renderer).expanded(1.2, 1.0) for t in shown]
-        if not any(a.overlaps(b) for a, b in itertools.pairwise(boxes)):
-            return
-
-
-def _latency_tick(ms: float, _pos=None) -> str:
-    """A latency axis tick in the unit that reads best: 20 us, 500 us, 2 ms."""
-    return f"{ms * 1000:g} us" if ms < 1 else f"{ms:g} ms"
-
-
-def _place_labels(ax, points: list[tuple[float, float, str]]) -> None:
-    """Each point's label beside it, at the first of a few offsets (right, above, below, left, further out) where
-    its box overlaps no label placed before and stays inside the axes."""
-    fig = ax.figure
-    renderer = fig.canvas.get_renderer()
-    frame = ax.get_window_extent(renderer)
-    placed = []
-    offsets = [(6, 4), (6, -12), (-6, 8), (-6, -14), (6, 16), (6, -24), (-6, 20), (-6, -26), (6, 28), (6, -36)]
-    for x, y, label in sorted(points, key=lambda p: (-p[1], p[0])):
-        for dx, dy in offsets:
-            text = ax.annotate(
-                label,
-                (x, y),
-                textcoords="offset points",
-                xytext=(dx, dy),
-                ha="left" if dx > 0 else "right",
-                fontsize=8,
-            )
-            box = text.get_window_extent(renderer).expanded(1.05, 1.15)
-            inside = box.x0 >= frame.x0 and box.x1 <= frame.x1 and box.y0 >= frame.y0 and box.y1 <= frame.y1
-            if inside and not any(box.overlaps(b) for b in placed):
-                placed.append(box)
-                break
-            text.remove()
-        else:  # nowhere free: the first offset, drawn over
-            ax.annotate(label, (x, y), textcoords="offset points", xytext=offsets[0], fontsize=8)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from lac.export import reference_actors as ref
-from lac.latency_bench import markdown_table, plot, run_latency
+from lac.latency_bench import markdown_table, run_latency
+from lac.latency_plot import plot
 from lac.runtime.latency import Protocol, summarize, time_calls, time_interleaved
 
 SMALL = dict(hidden=(64, 64), critic_hidden=(64, 64))
@@ -253,7 +254,7 @@ def test_latency_ticks_stand_apart_over_any_range(lo, hi, subs_kept):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from lac.latency_bench import latency_ticks
+    from lac.latency_plot import latency_ticks
 
     fig, ax = plt.subplots(figsize=(7, 4.6))
     ax.set_xscale("log")

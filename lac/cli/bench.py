@@ -69,6 +69,7 @@ def add(sub) -> None:
 def run(args) -> int:
     from lac import latency_bench as bench
     from lac.core.atomic import atomic_write_text
+    from lac.latency_plot import plot
 
     if args.bench_cmd == "plot":
         if len(args.results) == 1 and args.results[0].endswith(".json"):
@@ -87,7 +88,7 @@ def run(args) -> int:
                 atomic_write_text(args.json, json.dumps(doc, indent=2) + "\n")
         bench.refresh_scores(doc)
         scores = json.loads(Path(args.scores).read_text()) if args.scores else None
-        print(f"wrote {bench.plot(doc, args.out, scores)}")
+        print(f"wrote {plot(doc, args.out, scores)}")
         return 0
     from lac.runtime.latency import Protocol
 

@@ -335,7 +335,8 @@ def _zoo_table(
 
 def _zoo_figures(rows: list[dict], envs: list[str], out: Path) -> list[Path]:
     """Figure 1 per task: success against latency, every point measured above."""
-    from lac.latency_bench import method_name, plot
+    from lac.latency_bench import method_name
+    from lac.latency_plot import plot
 
     figures = []
     for i, env in enumerate(envs):
