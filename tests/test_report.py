@@ -268,6 +268,27 @@ def test_environment_row_is_mean_and_std_over_seeds_and_table3_compares_with_the
     assert h > w / 2  # two rows of panels (two environments), not one row of three
 
 
+def test_table5_curves_get_a_panel_per_family_in_the_tables_order_own_critic_first(tmp_path):
+    from PIL import Image
+
+    from lac.report.sweep import curve_panels, plot_seed_bands
+    from lac.report.table5 import family_panel, paired_families
+
+    env = "scene-play-singletask-task1-v0"
+    rows = [_row(env, m, s, 10.0 * s) for m in ("cac", "idql+lac", "idql", "lac-s", "td3bc", "lac-l") for s in (0, 1)]
+    assert paired_families(rows) == 2  # TD3+BC/lac-s and IDQL; CAC has no LAC-critic runs
+    assert paired_families([r for r in rows if r["preset"] != "idql+lac"]) == 1
+    assert list(curve_panels(rows, family_panel).items()) == [
+        (("scene-play", "task1", "TD3+BC (deterministic)"), ["td3bc", "lac-s"]),
+        (("scene-play", "task1", "IDQL (diffusion)"), ["idql", "idql+lac"]),
+        (("scene-play", "task1", "CAC (consistency)"), ["cac"]),
+        (("scene-play", "task1", "lac-l"), ["lac-l"]),  # a preset in no pair: a panel of its own, last
+    ]
+    assert list(curve_panels(rows).values()) == [["cac", "idql+lac", "idql", "lac-s", "td3bc", "lac-l"]]
+    w, h = Image.open(plot_seed_bands(rows, tmp_path / "t5.png", panel=family_panel)).size
+    assert 1.2 * h < w < 2.5 * h  # two rows of three panels (four drawn), not one row of four
+
+
 @settings(max_examples=40, deadline=None)
 @given(st.lists(st.floats(0, 100, allow_nan=False), min_size=2, max_size=8))
 def test_seed_stats_are_the_sample_std_and_a_bootstrap_interval_inside_the_seeds_range(values):

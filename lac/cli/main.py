@@ -232,7 +232,14 @@ def _add_report(sub) -> None:
     p.add_argument("--at", default="10000,20000", help="steps to report success at (default 10000,20000)")
     p.add_argument("--markdown", default=None, metavar="OUT")
     p.add_argument("--json", default=None, metavar="OUT")
-    p.add_argument("--plot", default=None, metavar="OUT.png")
+    p.add_argument(
+        "--plot",
+        default=None,
+        metavar="OUT.png",
+        help="draw the learning curves (success at each evaluation): one line per run, or, where runs are seeds "
+        "of one configuration, their mean with a band of ± one sample std, a panel per task; Table 5's runs (two "
+        "families or more, each on its own critic and the LAC critic) get a panel per family",
+    )
     p.add_argument("--title", default=None, help="the figure's title (default: the runs' environments)")
     p.add_argument(
         "--figure1",
@@ -302,8 +309,12 @@ def _run_report(args) -> int:
             }
         atomic_write_text(args.json, json.dumps(payload, indent=2) + "\n")
     if args.plot:
-        draw = report_sweep.plot_seed_bands if shapes else report.plot
-        print(f"wrote {draw(rows, args.plot, title=args.title)}")
+        if not shapes:
+            path = report.plot(rows, args.plot, title=args.title)
+        else:  # Table 5's runs (two families or more, each on both critics): a panel per family
+            panel = report_table5.family_panel if report_table5.paired_families(rows) >= 2 else None
+            path = report_sweep.plot_seed_bands(rows, args.plot, title=args.title, panel=panel)
+        print(f"wrote {path}")
     if args.figure1:
         from lac.figures import figure1_from_runs
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -256,29 +257,50 @@ def sweep_markdown(rows: list[dict], specs: list[str]) -> str:
     return "\n".join(out) + "\n"
 
 
-def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Path:
-    """A grid of panels (a row per environment, a panel per task); per configuration the mean success over
-    seeds at each evaluation with a ± sample-std band (none for one seed)."""
+def curve_panels(rows: list[dict], panel: Callable[[dict], tuple[str, int]] | None = None) -> dict[tuple, list[str]]:
+    """The learning-curve panels, (environment, task, panel title or "") -> the methods drawn in it, in order."""
+    places: dict[tuple, list[str]] = {}
+    for env, task in dict.fromkeys(env_task(r["env"]) for r in rows):
+        here = [r for r in rows if env_task(r["env"]) == (env, task)]
+        if panel is not None:
+            here = sorted(here, key=lambda r: panel(r)[1])
+        for r in here:
+            methods = places.setdefault((env, task, panel(r)[0] if panel is not None else ""), [])
+            if r["method"] not in methods:
+                methods.append(r["method"])
+    return places
+
+
+def plot_seed_bands(
+    rows: list[dict], out: Path, title: str | None = None, panel: Callable[[dict], tuple[str, int]] | None = None
+) -> Path:
+    """Learning curves, a panel per task (or, with ``panel``, per task and the panel title it gives a run, panels and
+    lines in the order of the place it gives): per configuration the mean success over seeds at each evaluation
+    with a ± sample-std band (none for one seed)."""
     import matplotlib  # (the train extra)
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt  # (the train extra)
 
-    t = sweep_tables(rows)
     if not any(r["evals"] for r in rows):
         raise UserError("no run has an evaluation yet; nothing to plot")
-    envs = list(dict.fromkeys(e for e, _ in t["tasks"]))  # a grid: one row per environment, its tasks across
-    ncols = max(sum(1 for e, _ in t["tasks"] if e == env) for env in envs)
-    fig, axes = plt.subplots(len(envs), ncols, figsize=(max(7.0, 5.5 * ncols), 4.4 * len(envs)), squeeze=False)
-    places = {}
-    for env, task in t["tasks"]:
-        row = envs.index(env)
-        places[(env, task)] = axes[row][sum(1 for k in places if k[0] == env)]
-    for ax in axes.flat:
-        if ax not in places.values():
+    places = curve_panels(rows, panel)
+    if panel is None:  # a row per environment, its tasks across
+        envs = list(dict.fromkeys(e for e, _, _ in places))
+        ncols = max(sum(1 for e, _, _ in places if e == env) for env in envs)
+        grid = [(envs.index(k[0]), sum(1 for j in list(places)[:i] if j[0] == k[0])) for i, k in enumerate(places)]
+        nrows = len(envs)
+    else:  # the panels in reading order, three to a row
+        ncols = min(3, len(places))
+        nrows = -(-len(places) // ncols)
+        grid = [divmod(i, ncols) for i in range(len(places))]
+    fig, axes = plt.subplots(nrows, ncols, figsize=(max(7.0, 5.0 * ncols), 4.2 * nrows), squeeze=False)
+    for i, ax in enumerate(axes.flat):  # a grid cell no panel takes stays blank
+        if divmod(i, ncols) not in grid:
             ax.axis("off")
-    for (env, task), ax in places.items():
-        for m in t["methods"]:
+    for (env, task, name), (row, col) in zip(places, grid):
+        ax = axes[row][col]
+        for m in places[(env, task, name)]:
             members = [r for r in rows if env_task(r["env"]) == (env, task) and r["method"] == m and r["evals"]]
             if not members:
                 continue
@@ -293,7 +315,8 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
             (line,) = ax.plot(steps, mean, "o-", label=f"{m} ({seed_label(counts)})")
             lo, hi = np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100)
             ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.2)
-        ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=f"{env} {task}")
+        head = f"{env} {task}" + (f": {name}" if name else "")
+        ax.set(xlabel="gradient steps", ylabel="success (%)", ylim=(-2, 102), title=head)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, title="mean over seeds, band ± sample std", title_fontsize=7)
     if title:
@@ -304,4 +327,4 @@ def plot_seed_bands(rows: list[dict], out: Path, title: str | None = None) -> Pa
     return Path(out)
 
 
-__all__ = ["expand_run_dirs", "plot_seed_bands", "sweep_markdown", "sweep_tables", "table3_reference"]
+__all__ = ["curve_panels", "expand_run_dirs", "plot_seed_bands", "sweep_markdown", "sweep_tables", "table3_reference"]

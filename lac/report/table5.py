@@ -25,6 +25,21 @@ FAMILY_TITLE = {
 }
 
 
+def family_panel(row: dict) -> tuple[str, int]:
+    """A run's learning-curve panel and its place: the families in the table's order, in each its own critic before
+    the LAC critic; a preset in no pair gets a panel of its own after them."""
+    for i, (fam, pair) in enumerate(TABLE5_PAIRS.items()):
+        if row["preset"] in pair:
+            return FAMILY_TITLE[fam], 2 * i + pair.index(row["preset"])
+    return row["preset"], 2 * len(TABLE5_PAIRS)
+
+
+def paired_families(rows: list[dict]) -> int:
+    """How many families have runs on both their own critic and the LAC critic."""
+    presets = {r["preset"] for r in rows}
+    return sum(own in presets and lac in presets for own, lac in TABLE5_PAIRS.values())
+
+
 def table5(rows: list[dict]) -> list[dict]:
     """Per task and family: the original critic's and the LAC critic's score (mean over finished seeds), the gain."""
     out = []
