@@ -165,6 +165,10 @@ def test_table5_pairs_each_family_with_its_lac_critic_preset_and_reports_the_gai
     assert "**+20.0** | yes |" in table5_markdown(two)
     overlap = [*rows, row("fql+lac", 2, 15.0)]  # 40 and 15 against 10 and 20: the seeds overlap
     assert "| +12.5 | no |" in table5_markdown(overlap)
+    below = [*rows, row("fql+lac", 2, 4.0)]  # 40 and 4 against 10 and 20: overlap; 5 and 4 would be below both
+    assert "| +7.0 | no |" in table5_markdown(below)
+    lower = [r for r in rows if r["preset"] != "fql+lac"] + [row("fql+lac", 0, 5.0), row("fql+lac", 1, 4.0)]
+    assert "| -10.5 | yes, the other way (its own critic higher) |" in table5_markdown(lower)
     # a grid variant of both presets is its own row, paired with the same variant
     alpha = [
         {**row("fql", 0, 50.0), "method": "fql (alpha=3)"},

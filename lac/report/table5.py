@@ -129,7 +129,9 @@ def table5_markdown(rows: list[dict]) -> str:
         else:
             gain = f"**{r['gain']:+.1f}**" if r["separated"] and r["gain"] > 0 else f"{r['gain']:+.1f}"
             one_seed = min(r["baseline"]["n"], r["lac_critic"]["n"]) < 2
-            sep = "one seed on a side" if one_seed else ("yes" if r["separated"] else "no")
+            sep = "one seed on a side" if one_seed else "no"
+            if not one_seed and r["separated"]:
+                sep = "yes" if r["gain"] > 0 else "yes, the other way (its own critic higher)"
         variant = r["variant"]
         if r.get("controlled"):  # the own critic at the LAC column's gamma: the controlled comparison
             variant = f"(controlled: both at {variant.strip('()')})"
