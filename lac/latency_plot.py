@@ -4,6 +4,7 @@ labels that stand apart (``lac bench plot``, ``lac report --figure1``, the demo'
 from __future__ import annotations
 
 import itertools
+import math
 from pathlib import Path
 
 from lac.core.errors import UserError
@@ -45,8 +46,10 @@ def plot(doc: dict, out: Path, scores: dict | None = None, title: str = "success
     ax.set(xlabel="per-action latency at batch 1 (log scale)", ylabel=ylabel, title=title)
     ax.grid(alpha=0.3)
     fig.tight_layout()
+    labelled = [(x, y, label) for x, y, _, label, _ in points]
+    _fit_labels_right(ax, labelled)
     latency_ticks(ax)
-    _place_labels(ax, [(x, y, label) for x, y, _, label, _ in points])
+    _place_labels(ax, labelled)
     out = Path(out)
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -76,15 +79,42 @@ def _latency_tick(ms: float, _pos=None) -> str:
     return f"{ms * 1000:g} us" if ms < 1 else f"{ms:g} ms"
 
 
+LABEL_OFFSETS = [(6, 4), (6, -12), (-6, 8), (-6, -14), (6, 16), (6, -24), (-6, 20), (-6, -26), (6, 28), (6, -36)]
+
+
+def _fit_labels_right(ax, points: list[tuple[float, float, str]]) -> None:
+    """Widen a log x axis on the right until every label fits at its first place, right of its point."""
+    renderer = ax.figure.canvas.get_renderer()
+    for _ in range(4):  # each widening shrinks a decade's width in pixels: a few rounds settle it
+        frame = ax.get_window_extent(renderer)
+        lo, hi = ax.get_xlim()
+        per_decade = frame.width / math.log10(hi / lo)
+        over = 0.0
+        for x, y, label in points:
+            text = ax.annotate(label, (x, y), textcoords="offset points", xytext=LABEL_OFFSETS[0], fontsize=8)
+            over = max(over, text.get_window_extent(renderer).x1 + 4 - frame.x1)
+            text.remove()
+        if over <= 0:
+            return
+        ax.set_xlim(lo, hi * 10 ** (over / per_decade))
+
+
 def _place_labels(ax, points: list[tuple[float, float, str]]) -> None:
-    """Each point's label beside it, at the first of a few offsets (right, above, below, left, further out) where
-    its box overlaps no label placed before and stays inside the axes."""
+    """Each point's label beside it, at the first of a few offsets (right, below, left, further out) where its box
+    overlaps no other point and no label placed before, and stays inside the axes."""
+    from matplotlib.transforms import Bbox  # (the train extra)
+
     fig = ax.figure
     renderer = fig.canvas.get_renderer()
     frame = ax.get_window_extent(renderer)
+    markers = {}  # each point's marker, as a box in display space: a label is not drawn over another point
+    for x, y, label in points:
+        px, py = ax.transData.transform((x, y))
+        markers[label] = Bbox.from_extents(px - 5, py - 5, px + 5, py + 5)
     placed = []
-    offsets = [(6, 4), (6, -12), (-6, 8), (-6, -14), (6, 16), (6, -24), (-6, 20), (-6, -26), (6, 28), (6, -36)]
+    offsets = LABEL_OFFSETS
     for x, y, label in sorted(points, key=lambda p: (-p[1], p[0])):
+        others = [b for name, b in markers.items() if name != label]
         for dx, dy in offsets:
             text = ax.annotate(
                 label,
@@ -96,7 +126,7 @@ def _place_labels(ax, points: list[tuple[float, float, str]]) -> None:
             )
             box = text.get_window_extent(renderer).expanded(1.05, 1.15)
             inside = box.x0 >= frame.x0 and box.x1 <= frame.x1 and box.y0 >= frame.y0 and box.y1 <= frame.y1
-            if inside and not any(box.overlaps(b) for b in placed):
+            if inside and not any(box.overlaps(b) for b in placed + others):
                 placed.append(box)
                 break
             text.remove()

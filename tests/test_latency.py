@@ -270,3 +270,51 @@ def test_latency_ticks_stand_apart_over_any_range(lo, hi, subs_kept):
     assert ("20 us" in texts) == subs_kept  # a 2 of 1-2-5 is kept only where the labels fit
     assert all(t.endswith((" us", " ms")) for t in texts)
     plt.close(fig)
+
+
+def test_figure1_labels_fit_inside_the_axes_over_no_other_point_or_label():
+    # the scene figure's crowded corner: four methods within a decade and a few points of success, the slowest of
+    # them with the longest label, where it once went to the left of its point, over another point's label
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.transforms import Bbox
+
+    from lac.latency_plot import _fit_labels_right, _place_labels
+
+    points = [
+        (0.009, 89.3, "LAC-S"),
+        (0.009, 31.0, "TD3+BC"),
+        (0.0498, 68.0, "FQL"),
+        (0.0499, 62.7, "FQL + LAC critic"),
+        (2.21, 11.3, "CAC"),
+        (3.18, 11.7, "CAC + LAC critic"),
+        (10.1, 35.3, "IDQL"),
+        (12.9, 17.3, "IDQL + LAC critic"),
+    ]
+    fig, ax = plt.subplots(figsize=(7, 4.6))
+    ax.scatter([p[0] for p in points], [p[1] for p in points])
+    ax.set_xscale("log")
+    ax.set_xlim(0.009 / 2.5, 12.9 * 4)
+    ax.set_ylim(-5, 110)
+    fig.tight_layout()
+    _fit_labels_right(ax, points)
+    assert ax.get_xlim()[1] > 12.9 * 4  # widened for "IDQL + LAC critic"
+    _place_labels(ax, points)
+    renderer = fig.canvas.get_renderer()
+    frame = ax.get_window_extent(renderer)
+    labels = {t.get_text(): t for t in ax.texts}
+    assert set(labels) == {p[2] for p in points}
+    boxes = {name: t.get_window_extent(renderer) for name, t in labels.items()}
+    for *_, name in points:
+        box = boxes[name]
+        assert frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0 and box.y1 <= frame.y1
+        assert not any(box.overlaps(b) for other, b in boxes.items() if other != name)
+        for ox, oy, other in points:
+            if other != name:
+                px, py = ax.transData.transform((ox, oy))
+                assert not box.overlaps(Bbox.from_extents(px - 5, py - 5, px + 5, py + 5)), (name, other)
+    px, _ = ax.transData.transform((12.9, 17.3))
+    assert boxes["IDQL + LAC critic"].x0 > px  # the slowest point's label is on its right
+    plt.close(fig)
