@@ -39,7 +39,7 @@ def plot(doc: dict, out: Path, scores: dict | None = None, title: str = "success
         ax.scatter(x, y, s=90 if lac_point else 50, marker="*" if lac_point else "o", color=color, zorder=3)
     ax.set_xscale("log")
     xs = [p[0] for p in points]
-    ax.set_xlim(min(xs) / 2.5, max(xs) * 4)  # room for the labels right of the slowest point
+    ax.set_xlim(min(xs) / 2.5, max(xs) * 4)  # a margin; _fit_labels_right widens it where a label needs more
     ax.set_ylim(-5, 110)
     spread = any(p[2] for p in points)
     ylabel = "success (%): mean, bar ± sample std over seeds" if spread else "success (%)"
@@ -112,10 +112,9 @@ def _place_labels(ax, points: list[tuple[float, float, str]]) -> None:
         px, py = ax.transData.transform((x, y))
         markers[label] = Bbox.from_extents(px - 5, py - 5, px + 5, py + 5)
     placed = []
-    offsets = LABEL_OFFSETS
     for x, y, label in sorted(points, key=lambda p: (-p[1], p[0])):
         others = [b for name, b in markers.items() if name != label]
-        for dx, dy in offsets:
+        for dx, dy in LABEL_OFFSETS:
             text = ax.annotate(
                 label,
                 (x, y),
@@ -131,4 +130,4 @@ def _place_labels(ax, points: list[tuple[float, float, str]]) -> None:
                 break
             text.remove()
         else:  # nowhere free: the first offset, drawn over
-            ax.annotate(label, (x, y), textcoords="offset points", xytext=offsets[0], fontsize=8)
+            ax.annotate(label, (x, y), textcoords="offset points", xytext=LABEL_OFFSETS[0], fontsize=8)
