@@ -398,6 +398,31 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
         assert draw(rows, tmp_path / f"{draw.__name__}.png").stat().st_size > 10_000
 
 
+def test_a_scaling_line_bars_only_its_points_of_two_seeds_and_draws_no_band_between_points():
+    """A point of two seeds gets a ± sample-std bar and a mark per seed; a point of one seed a "1 seed" note, no bar;
+    nothing is filled between points (a band would draw a spread where no run was)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import PolyCollection
+
+    from lac.report import scaling
+    from lac.report.sweep import seed_stats
+
+    two, one = {**seed_stats([80.0, 90.0]), "scores": [80.0, 90.0]}, {**seed_stats([50.0]), "scores": [50.0]}
+    fig, ax = plt.subplots()
+    scaling._line(ax, [4, 32], [one, two], "LAC")
+    (bar,) = ax.containers
+    ((x0, lo), (_, hi)) = bar.lines[2][0].get_segments()[0]
+    assert x0 == 32 and (lo, hi) == pytest.approx((85.0 - two["std"], 85.0 + two["std"]))
+    seeds = [ln for ln in ax.lines if ln.get_marker() == "x"]
+    assert [list(ln.get_ydata()) for ln in seeds] == [[80.0, 90.0]]
+    assert [t.get_text() for t in ax.texts] == ["1 seed"]
+    assert not [c for c in ax.collections if isinstance(c, PolyCollection)]
+    plt.close(fig)
+
+
 def test_a_runs_cpu_is_its_segments_one_cpu_else_mixed_or_unrecorded():
     from lac.report.runs import _cpu
 

@@ -46,6 +46,7 @@ def _points(rows: list[dict], key) -> dict:
             **seed_stats([r["score"] for r in done]),
             "runs": len(members),
             "seeds": sorted(r["seed"] for r in done),
+            "scores": [r["score"] for r in sorted(done, key=lambda r: r["seed"])],  # in the seeds' order
             "steps_per_sec": sum(rates) / len(rates) if rates else None,
             "cpus": sorted({r.get("cpu") or "unrecorded" for r in done}),  # whose steps/s those are
         }
@@ -173,22 +174,31 @@ def _plt():
 
 
 def _line(ax, xs, cs, label, marker="o"):
+    """One line through the points' means. A point of two seeds or more carries a bar of ± one sample std and its
+    seeds' own scores as dots; a point of one seed says so. (No band between points: it would draw a spread at
+    depths or sizes that no run measured.)"""
     done = [(x, c) for x, c in zip(xs, cs) if c["mean"] is not None]
     if not done:
         return
     x = np.array([d[0] for d in done], float)
     y = np.array([d[1]["mean"] for d in done])
-    err = np.array([d[1]["std"] or 0.0 for d in done])
+    from matplotlib.transforms import offset_copy  # (the train extra)
+
     (line,) = ax.plot(x, y, marker + "-", label=label)
-    if err.any():
-        ax.fill_between(x, y - err, y + err, color=line.get_color(), alpha=0.18)
     for xi, (_, c) in zip(x, done):
-        if c["n"] == 1:
+        if c["n"] >= 2:
+            ax.errorbar(xi, c["mean"], yerr=c["std"], color=line.get_color(), capsize=3, lw=1)
+            beside = offset_copy(ax.transData, ax.figure, x=6, units="points")  # the seeds just right of the bar
+            ax.plot(np.full(len(c["scores"]), xi), c["scores"], "x", color=line.get_color(), ms=4, transform=beside)
+        else:
             ax.annotate("1 seed", (xi, c["mean"]), textcoords="offset points", xytext=(3, -10), fontsize=6)
 
 
+SPREAD_LABEL = "success (%): mean; bar ± sample std, x each seed"
+
+
 def depth_figure(rows: list[dict], out: Path) -> Path:
-    """Figure 3: success against critic depth (log axis), one line per critic, a ± sample-std band."""
+    """Figure 3: success against critic depth (log axis), one line per critic (see ``_line`` for the spread)."""
     pts = depth_points(rows)
     if not any(c["mean"] is not None for c in pts.values()):
         raise UserError("no finished run of Figure 3's critics ([256]x2 actor, width 256) to draw")
@@ -198,7 +208,7 @@ def depth_figure(rows: list[dict], out: Path) -> Path:
         here = sorted((layers, c) for (lab, layers), c in pts.items() if lab == label)
         _line(ax, [h[0] for h in here], [h[1] for h in here], label)
     _depth_axis(ax, matplotlib)
-    ax.set(ylabel="success (%): mean, band ± sample std", ylim=(-3, 103), title="critic depth (Figure 3 shape)")
+    ax.set(ylabel=SPREAD_LABEL, ylim=(-3, 103), title="critic depth (Figure 3 shape)")
     ax.legend(fontsize=7, loc="best")
     return _save(fig, plt, out)
 
@@ -248,7 +258,7 @@ def actor_figure(rows: list[dict], out: Path, latency: dict | None = None) -> Pa
         label = f"[{hidden.replace('x', ',')}]" + ("" if lat is None else f"\n{1000 * lat:.0f} us")
         ax.annotate(label, (params, c["mean"]), textcoords="offset points", xytext=(4, 6), fontsize=7)
     ax.set_xscale("log")
-    ax.set(xlabel="actor parameters (log scale)", ylabel="success (%): mean, band ± sample std", ylim=(-3, 103))
+    ax.set(xlabel="actor parameters (log scale)", ylabel=SPREAD_LABEL, ylim=(-3, 103))
     ax.set_title("actor size (Figure 6 shape)")
     ax.grid(alpha=0.3)
     return _save(fig, plt, out)
