@@ -369,7 +369,7 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
         _scaling_row("mlp", "mse", 1, 4, 0, 30.0),
         _scaling_row("mlp", "mse", 1, 4, 1, 40.0),
         _scaling_row("resmlp", "mse", 1, 4, 0, 20.0),
-        _scaling_row("resmlp", "categorical", 4, 4, 0, 10.0),
+        {**_scaling_row("resmlp", "categorical", 4, 4, 0, 10.0), "score_se": 2.5},
         _scaling_row("resmlp", "categorical", 4, 32, 0, 90.0),
         _scaling_row("resmlp", "categorical", 4, 32, 1, 80.0),
         _scaling_row("resmlp", "categorical", 1, 32, 0, 50.0),
@@ -382,12 +382,17 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert depth[(lac, 32)]["mean"] == 85.0 and depth[(lac, 32)]["n"] == 2 and depth[(lac, 4)]["n"] == 1
     assert depth[("plain MLP, 1-step MSE (TD3+BC's)", 4)]["steps_per_sec"] == 25.0
     table = scaling.depth_markdown(rows)  # a rate beside the CPU it was measured on
-    assert f"| {lac} | 4 | 10.0 (one seed: seed 0) | 25.0 | AuthenticAMD family 26 model 2 |" in table
+    assert (
+        f"| {lac} | 4 | 10.0 (one seed: seed 0; episodes' s.e. 2.5) | 25.0 | AuthenticAMD family 26 model 2 |" in table
+    )
     assert f"| {lac} | 32 | 85.0 ± 7.1 [80.0, 90.0] (2 seeds) | 3.1 | unrecorded |" in table
     assert all(k[0] != "x" for k in depth) and (lac, 16) not in depth  # the [64]x2 actor is not Figure 3's
     grid = scaling.nstep_points(rows)
     assert grid[(1, 32)]["mean"] == 50.0 and grid[(8, 4)]["mean"] is None  # unfinished: queued
     assert "| 8 | queued |  |" in scaling.nstep_markdown(rows)
+    assert "own evaluation episodes alone (binomial, the last three evaluations) is 2.5 to 2.5 points" in (
+        scaling.nstep_markdown(rows)
+    )
     actor = scaling.actor_points(rows)
     assert sorted(actor) == [(1280, "64x64"), (5120, "256x256")]
     assert "| [256, 256] | 5,120 | 85.0 ± 7.1 [80.0, 90.0] (2 seeds) | 30.0 us |" in scaling.actor_markdown(
@@ -396,6 +401,25 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert "| [64, 64] | 1,280 | 60.0 (one seed: seed 0) |" in scaling.actor_markdown(rows)
     for draw in (scaling.depth_figure, scaling.nstep_figure, scaling.actor_figure):
         assert draw(rows, tmp_path / f"{draw.__name__}.png").stat().st_size > 10_000
+
+
+def test_a_scores_episode_standard_error_is_the_binomial_one_of_its_last_three_evaluations():
+    """sqrt(sum p(1 - p) / episodes) / 3: zero where every episode agrees, largest at p = 0.5, shrinking as
+    sqrt(episodes); unknown where an evaluation did not record its episodes or its success."""
+    import math
+
+    from lac.run.records import score_standard_error
+
+    def ev(p, n=50):
+        return {"step": 0, "success": p, "episodes": n}
+
+    half = score_standard_error([ev(0.9), ev(0.5), ev(0.5), ev(0.5)])  # only the last three count
+    assert half == pytest.approx(math.sqrt(3 * 0.25 / 50) / 3)
+    assert score_standard_error([ev(1.0), ev(0.0), ev(1.0)]) == 0.0
+    assert score_standard_error([ev(0.3)] * 3) < half
+    assert score_standard_error([ev(0.5, 200)] * 3) == pytest.approx(half / 2)
+    assert score_standard_error([ev(0.5), {"step": 1, "success": 0.5}]) is None
+    assert score_standard_error([]) is None
 
 
 def test_a_scaling_line_bars_only_its_points_of_two_seeds_and_draws_no_band_between_points():

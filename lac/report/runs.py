@@ -8,7 +8,7 @@ from pathlib import Path
 
 from lac.config import RESUME_SETTINGS, Config, ConfigError, make_config, resolve
 from lac.core.errors import UserError
-from lac.run.records import final_score, load_config, read_jsonl
+from lac.run.records import final_score, load_config, read_jsonl, score_standard_error
 from lac.run.rundir import RunDir
 from lac.sweep.cell import cell_conflicts, sweep_id
 
@@ -133,6 +133,7 @@ def collect(run_dirs, at=(10_000, 20_000), planned: dict | None = None) -> list[
             "online": _online_pair(cfg, by_step, meta),
             "success_at": {str(s): (_pct100(by_step[s]["success"]) if s in by_step else None) for s in at},
             "score": _pct100(final_score(evals)),
+            "score_se": _pct100(score_standard_error(evals)),  # from its episodes alone (a floor, not seed spread)
             "evals": [(e["step"], 100 * e["success"]) for e in evals if e.get("success") is not None],
             "return_mean": None if not evals else sum(e.get("return_mean", 0.0) for e in evals[-3:]) / len(evals[-3:]),
             "last_logs": _last_logs(metrics),

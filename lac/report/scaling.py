@@ -47,6 +47,8 @@ def _points(rows: list[dict], key) -> dict:
             "runs": len(members),
             "seeds": sorted(r["seed"] for r in done),
             "scores": [r["score"] for r in sorted(done, key=lambda r: r["seed"])],  # in the seeds' order
+            # a one-seed point's score: its standard error from its evaluation episodes alone (a floor, see _text)
+            "episode_se": done[0].get("score_se") if len(done) == 1 else None,
             "steps_per_sec": sum(rates) / len(rates) if rates else None,
             "cpus": sorted({r.get("cpu") or "unrecorded" for r in done}),  # whose steps/s those are
         }
@@ -90,11 +92,18 @@ def actor_points(rows: list[dict]) -> dict:
     return _points(rows, key)
 
 
+EPISODE_SE_NOTE = (
+    "A point of one seed carries its score's standard error from its own evaluation episodes alone (binomial, over "
+    "the last three evaluations): a floor on how sure that run's score is, since another seed adds its own spread."
+)
+
+
 def _text(c: dict) -> str:
     if c["mean"] is None:
         return f"queued or running ({c['runs']} run(s), none finished)"
     if c["n"] < 2:
-        return f"{c['mean']:.1f} (one seed: seed {c['seeds'][0]})"
+        se = "" if c.get("episode_se") is None else f"; episodes' s.e. {c['episode_se']:.1f}"
+        return f"{c['mean']:.1f} (one seed: seed {c['seeds'][0]}{se})"
     lo, hi = c["ci95"]
     return f"{c['mean']:.1f} ± {c['std']:.1f} [{lo:.1f}, {hi:.1f}] ({c['n']} seeds)"
 
@@ -111,7 +120,7 @@ def depth_markdown(rows: list[dict]) -> str:
         "Figure 3 shape: score (success %, mean of the last three evaluations) against critic depth (hidden layers; "
         "a residual block is 4), mean ± sample std over seeds [95% bootstrap interval], and a step's cost "
         "(update steps per second, the runs' logged median, evaluations included, on the CPU named beside it: rates "
-        "of two CPUs do not compare).",
+        "of two CPUs do not compare). " + EPISODE_SE_NOTE,
         "",
         "| critic | layers | score | steps/s | CPU |",
         "| --- | ---: | --- | ---: | --- |",
@@ -141,6 +150,11 @@ def nstep_markdown(rows: list[dict]) -> str:
             c = pts.get((n, d))
             cells.append("" if c is None else ("queued" if c["mean"] is None else f"{c['mean']:.1f}"))
         out.append(f"| {n} | " + " | ".join(cells) + " |")
+    ses = [c["episode_se"] for c in pts.values() if c.get("episode_se") is not None]
+    if ses:
+        out += ["", f"Each cell is one run. Its score's standard error from its own evaluation episodes alone "
+                f"(binomial, the last three evaluations) is {min(ses):.1f} to {max(ses):.1f} points: a floor on how "
+                "sure a cell is, since another seed adds its own spread."]  # fmt: skip
     return "\n".join(out) + "\n"
 
 
@@ -150,7 +164,8 @@ def actor_markdown(rows: list[dict], latency: dict | None = None) -> str:
         return ""
     latency = latency or {}
     out = [
-        "Figure 6 shape: the 32-layer LAC critic with actors of growing size; score against the actor's parameters.",
+        "Figure 6 shape: the 32-layer LAC critic with actors of growing size; score against the actor's parameters. "
+        + EPISODE_SE_NOTE,
         "",
         "| actor | parameters | score | batch-1 latency (p50) |",
         "| --- | ---: | --- | ---: |",

@@ -102,9 +102,20 @@ def final_score(evals: list[dict]) -> float | None:
     return float(np.mean(last))
 
 
+def score_standard_error(evals: list[dict]) -> float | None:
+    """The standard error of ``final_score`` from its episodes alone: sqrt(sum p(1 - p) / episodes) / 3 over the last
+    three evaluations, each a binomial draw of its own policy. A floor on how sure one run's score is: another seed
+    adds its own spread on top."""
+    last = evals[-3:]
+    if not last or any(e.get("success") is None or not e.get("episodes") for e in last):
+        return None
+    var = sum(e["success"] * (1 - e["success"]) / e["episodes"] for e in last)
+    return float(np.sqrt(var)) / len(last)
+
+
 def final_return(evals: list[dict]) -> float | None:
     """The mean return of the last three evaluations (the score where an environment reports no success)."""
     return float(np.mean([e["return_mean"] for e in evals[-3:]])) if evals else None
 
 
-__all__ = ["final_return", "final_score", "plot_curves", "read_jsonl"]
+__all__ = ["final_return", "final_score", "plot_curves", "read_jsonl", "score_standard_error"]
