@@ -389,6 +389,9 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert all(k[0] != "x" for k in depth) and (lac, 16) not in depth  # the [64]x2 actor is not Figure 3's
     grid = scaling.nstep_points(rows)
     assert grid[(1, 32)]["mean"] == 50.0 and grid[(8, 4)]["mean"] is None  # unfinished: queued
+    assert "| 1 |  | 50.0 |" in scaling.nstep_markdown(rows) and "| 85.0 ± 7.1 (2 seeds) |" in scaling.nstep_markdown(
+        rows
+    )
     assert "| 8 | queued |  |" in scaling.nstep_markdown(rows)
     assert "own evaluation episodes alone (binomial, the last three evaluations) is 2.5 to 2.5 points" in (
         scaling.nstep_markdown(rows)

@@ -131,6 +131,13 @@ def depth_markdown(rows: list[dict]) -> str:
     return "\n".join(out) + "\n"
 
 
+def _cell_text(c: dict, fmt: str, sep: str = " ") -> str:
+    """A heatmap cell's score; a cell of two seeds or more also gives its sample std and its seed count."""
+    if c["n"] < 2:
+        return format(c["mean"], fmt)
+    return f"{c['mean']:{fmt}}{sep}± {c['std']:{fmt}} ({c['n']} seeds)"
+
+
 def nstep_markdown(rows: list[dict]) -> str:
     pts = nstep_points(rows)
     if not pts:
@@ -139,7 +146,7 @@ def nstep_markdown(rows: list[dict]) -> str:
     depths = sorted({d for _, d in pts})
     out = [
         "Figure 4 shape: the residual LayerNorm critic with the categorical loss, score by n-step horizon (rows) and "
-        "depth (columns); one seed is one seed.",
+        "depth (columns); a cell is one seed unless it says otherwise, and one seed is one seed.",
         "",
         "| n | " + " | ".join(f"{d} layers" for d in depths) + " |",
         "| --- |" + " ---: |" * len(depths),
@@ -148,11 +155,11 @@ def nstep_markdown(rows: list[dict]) -> str:
         cells = []
         for d in depths:
             c = pts.get((n, d))
-            cells.append("" if c is None else ("queued" if c["mean"] is None else f"{c['mean']:.1f}"))
+            cells.append("" if c is None else ("queued" if c["mean"] is None else _cell_text(c, ".1f")))
         out.append(f"| {n} | " + " | ".join(cells) + " |")
     ses = [c["episode_se"] for c in pts.values() if c.get("episode_se") is not None]
     if ses:
-        out += ["", f"Each cell is one run. Its score's standard error from its own evaluation episodes alone "
+        out += ["", f"Where a cell is one run, its score's standard error from its own evaluation episodes alone "
                 f"(binomial, the last three evaluations) is {min(ses):.1f} to {max(ses):.1f} points: a floor on how "
                 "sure a cell is, since another seed adds its own spread."]  # fmt: skip
     return "\n".join(out) + "\n"
@@ -245,7 +252,7 @@ def nstep_figure(rows: list[dict], out: Path) -> Path:
     for i, n in enumerate(ns):
         for j, d in enumerate(depths):
             c = pts.get((n, d))
-            text = "" if c is None else ("queued" if c["mean"] is None else f"{c['mean']:.0f}")
+            text = "" if c is None else ("queued" if c["mean"] is None else _cell_text(c, ".0f", "\n"))
             dark = np.isnan(grid[i, j]) or grid[i, j] > 60
             ax.text(j, i, text, ha="center", va="center", fontsize=9, color="black" if dark else "white")
     ax.set_xticks(range(len(depths)), [str(d) for d in depths])
