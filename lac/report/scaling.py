@@ -25,6 +25,7 @@ DEPTH_CRITICS = {
 }
 LAC_ACTOR = [256, 256]  # the actor of Figures 3 and 4 (lac-s's, and td3bc's)
 LAC_DEPTH = 32  # the critic of Figure 6
+SPREAD_LABEL = "success (%): mean; bar ± sample std, x each seed"  # the y axis of Figures 3 and 6 (see _line)
 
 
 def _finished(r: dict) -> bool:
@@ -197,7 +198,7 @@ def _plt():
 
 def _line(ax, xs, cs, label, marker="o"):
     """One line through the points' means. A point of two seeds or more carries a bar of ± one sample std and its
-    seeds' own scores as dots; a point of one seed says so. (No band between points: it would draw a spread at
+    seeds' own scores as crosses; a point of one seed says so. (No band between points: it would draw a spread at
     depths or sizes that no run measured.)"""
     done = [(x, c) for x, c in zip(xs, cs) if c["mean"] is not None]
     if not done:
@@ -214,9 +215,6 @@ def _line(ax, xs, cs, label, marker="o"):
             ax.plot(np.full(len(c["scores"]), xi), c["scores"], "x", color=line.get_color(), ms=4, transform=beside)
         else:
             ax.annotate("1 seed", (xi, c["mean"]), textcoords="offset points", xytext=(3, -10), fontsize=6)
-
-
-SPREAD_LABEL = "success (%): mean; bar ± sample std, x each seed"
 
 
 def depth_figure(rows: list[dict], out: Path) -> Path:
