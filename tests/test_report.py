@@ -402,6 +402,9 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
         rows, {"256x256": 0.03}
     )
     assert "| [64, 64] | 1,280 | 60.0 (one seed: seed 0) |" in scaling.actor_markdown(rows)
+    assert [scaling.actor_shape(h) for h in ("64x64", "1024x1024x1024x1024", "512x256")] == [
+        "[64]x2", "[1024]x4", "[512, 256]"
+    ]  # fmt: skip
     for draw in (scaling.depth_figure, scaling.nstep_figure, scaling.actor_figure):
         assert draw(rows, tmp_path / f"{draw.__name__}.png").stat().st_size > 10_000
 

@@ -260,9 +260,15 @@ def nstep_figure(rows: list[dict], out: Path) -> Path:
     return _save(fig, plt, out)
 
 
+def actor_shape(hidden: str) -> str:
+    """An actor's hidden sizes as the paper writes them: "256x256" -> "[256]x2", "512x256" -> "[512, 256]"."""
+    sizes = hidden.split("x")
+    return f"[{sizes[0]}]x{len(sizes)}" if len(set(sizes)) == 1 else f"[{', '.join(sizes)}]"
+
+
 def actor_figure(rows: list[dict], out: Path, latency: dict | None = None) -> Path:
-    """Figure 6: success against the actor's parameter count (log axis), each point labelled with its hidden sizes
-    (and its artifact's batch-1 latency where given)."""
+    """Figure 6: success against the actor's parameter count (log axis); each point's shape (and its artifact's
+    batch-1 latency where given) is written under it at the foot of the axes, clear of the points and their bars."""
     pts = actor_points(rows)
     if not any(c["mean"] is not None for c in pts.values()):
         raise UserError("no finished run of the 32-layer LAC critic to draw")
@@ -271,16 +277,20 @@ def actor_figure(rows: list[dict], out: Path, latency: dict | None = None) -> Pa
     fig, ax = plt.subplots(figsize=(6.4, 4.2))
     here = sorted(pts.items())
     _line(ax, [p for (p, _), _ in here], [c for _, c in here], "LAC critic, 32 layers")
+    drawn = [params for (params, _), c in here if c["mean"] is not None]
     for (params, hidden), c in here:
         if c["mean"] is None:
             continue
         lat = latency.get(hidden)
-        label = f"[{hidden.replace('x', ',')}]" + ("" if lat is None else f"\n{1000 * lat:.0f} us")
-        ax.annotate(label, (params, c["mean"]), textcoords="offset points", xytext=(4, 6), fontsize=7)
+        label = actor_shape(hidden) + ("" if lat is None else f"\n{1000 * lat:.0f} us")
+        ax.annotate(label, (params, 2), ha="center", va="bottom", fontsize=7)
+        ax.axvline(params, color="0.85", lw=0.6, zorder=0)
     ax.set_xscale("log")
+    ax.set_xlim(min(drawn) / 2, max(drawn) * 2)  # room for the first and last labels
     ax.set(xlabel="actor parameters (log scale)", ylabel=SPREAD_LABEL, ylim=(-3, 103))
-    ax.set_title("actor size (Figure 6 shape)")
-    ax.grid(alpha=0.3)
+    foot = "its shape and batch-1 latency (p50)" if latency else "its shape"
+    ax.set_title(f"actor size (Figure 6 shape); under each point, {foot}", fontsize=10)
+    ax.grid(alpha=0.3, axis="y")
     return _save(fig, plt, out)
 
 
