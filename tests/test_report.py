@@ -396,12 +396,13 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert "own evaluation episodes alone (binomial, the last three evaluations) is 2.5 to 2.5 points" in (
         scaling.nstep_markdown(rows)
     )
+    assert all(scaling.SE_FLOOR in t for t in (scaling.nstep_markdown(rows), scaling.actor_markdown(rows)))
     actor = scaling.actor_points(rows)
     assert sorted(actor) == [(1280, "64x64"), (5120, "256x256")]
-    assert "| [256, 256] | 5,120 | 85.0 ± 7.1 [80.0, 90.0] (2 seeds) | 30.0 us |" in scaling.actor_markdown(
+    assert "| [256]x2 | 5,120 | 85.0 ± 7.1 [80.0, 90.0] (2 seeds) | 30.0 us |" in scaling.actor_markdown(
         rows, {"256x256": 0.03}
     )
-    assert "| [64, 64] | 1,280 | 60.0 (one seed: seed 0) |" in scaling.actor_markdown(rows)
+    assert "| [64]x2 | 1,280 | 60.0 (one seed: seed 0) |" in scaling.actor_markdown(rows)
     assert [scaling.actor_shape(h) for h in ("64x64", "1024x1024x1024x1024", "512x256")] == [
         "[64]x2", "[1024]x4", "[512, 256]"
     ]  # fmt: skip

@@ -354,7 +354,7 @@ def _scaling(args, rows: list[dict]) -> str:
                 "\nLatency: batch 1, 10,000 calls each in 10 interleaved rounds (a 100-call warm-up in each), one "
                 "thread, in one run: "
                 + "; ".join(
-                    f"[{k}] {v['source'] if v['source'].startswith('untrained') else 'its artifact'}"
+                    f"{scaling.actor_shape(k)} {v['source'] if v['source'].startswith('untrained') else 'its artifact'}"
                     for k, v in timed.items()
                 )
                 + "\n"

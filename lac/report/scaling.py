@@ -93,9 +93,11 @@ def actor_points(rows: list[dict]) -> dict:
     return _points(rows, key)
 
 
+# what a one-seed score's episode standard error is, said once for the depth and actor tables and the heatmap's note
+SE_FLOOR = "a floor on how sure one run's score is, since another seed adds its own spread"
 EPISODE_SE_NOTE = (
     "A point of one seed carries its score's standard error from its own evaluation episodes alone (binomial, over "
-    "the last three evaluations): a floor on how sure that run's score is, since another seed adds its own spread."
+    f"the last three evaluations): {SE_FLOOR}."
 )
 
 
@@ -160,9 +162,9 @@ def nstep_markdown(rows: list[dict]) -> str:
         out.append(f"| {n} | " + " | ".join(cells) + " |")
     ses = [c["episode_se"] for c in pts.values() if c.get("episode_se") is not None]
     if ses:
-        out += ["", f"Where a cell is one run, its score's standard error from its own evaluation episodes alone "
-                f"(binomial, the last three evaluations) is {min(ses):.1f} to {max(ses):.1f} points: a floor on how "
-                "sure a cell is, since another seed adds its own spread."]  # fmt: skip
+        span = f"{min(ses):.1f} to {max(ses):.1f} points"
+        out += ["", "Where a cell is one run, its score's standard error from its own evaluation episodes alone "
+                f"(binomial, the last three evaluations) is {span}: {SE_FLOOR}."]  # fmt: skip
     return "\n".join(out) + "\n"
 
 
@@ -181,8 +183,7 @@ def actor_markdown(rows: list[dict], latency: dict | None = None) -> str:
     for (params, hidden), c in sorted(pts.items()):
         lat = latency.get(hidden)
         out.append(
-            f"| [{hidden.replace('x', ', ')}] | {params:,} | {_text(c)} | "
-            f"{'' if lat is None else f'{1000 * lat:.1f} us'} |"
+            f"| {actor_shape(hidden)} | {params:,} | {_text(c)} | {'' if lat is None else f'{1000 * lat:.1f} us'} |"
         )
     return "\n".join(out) + "\n"
 
