@@ -376,6 +376,7 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
         _scaling_row("resmlp", "categorical", 8, 4, 0, 5.0, done=False),
         _scaling_row("resmlp", "categorical", 4, 32, 0, 60.0, hidden=(64, 64)),
         _scaling_row("resmlp", "categorical", 4, 16, 0, 99.0, hidden=(64, 64)),  # not Figure 6's critic
+        _scaling_row("resmlp", "categorical", 4, 64, 0, 70.0),  # one horizon at 64 layers: Figure 3's alone
     ]
     depth = scaling.depth_points(rows)
     lac = "LAC: residual + LayerNorm, n = 4, categorical"
@@ -389,6 +390,8 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     assert all(k[0] != "x" for k in depth) and (lac, 16) not in depth  # the [64]x2 actor is not Figure 3's
     grid = scaling.nstep_points(rows)
     assert grid[(1, 32)]["mean"] == 50.0 and grid[(8, 4)]["mean"] is None  # unfinished: queued
+    assert depth[(lac, 64)]["mean"] == 70.0 and {d for _, d in grid} == {4, 32}  # a depth of one n: no grid column
+    assert "Left out of the grid, for it ran one horizon only: 64 layers" in scaling.nstep_markdown(rows)
     assert "| 1 |  | 50.0 |" in scaling.nstep_markdown(rows) and "| 85.0 ± 7.1 (2 seeds) |" in scaling.nstep_markdown(
         rows
     )

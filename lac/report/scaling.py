@@ -68,8 +68,8 @@ def depth_points(rows: list[dict]) -> dict:
     return _points(rows, key)
 
 
-def nstep_points(rows: list[dict]) -> dict:
-    """Figure 4's cells: ``(n, layers) -> stats`` for the residual categorical critic with the [256]x2 actor."""
+def _nstep_cells(rows: list[dict]) -> dict:
+    """``(n, layers) -> stats`` for every run of the residual categorical critic with the [256]x2 actor."""
 
     def key(r):
         critic, loss, n = r["critic_recipe"]
@@ -78,6 +78,21 @@ def nstep_points(rows: list[dict]) -> dict:
         return n, r["critic_layers"]
 
     return _points(rows, key)
+
+
+def one_horizon_depths(rows: list[dict]) -> list[int]:
+    """Depths of the residual categorical critic that ran a single n-step horizon: they compare no horizons."""
+    horizons: dict = {}
+    for n, d in _nstep_cells(rows):
+        horizons.setdefault(d, set()).add(n)
+    return sorted(d for d, ns in horizons.items() if len(ns) < 2)
+
+
+def nstep_points(rows: list[dict]) -> dict:
+    """Figure 4's cells: ``(n, layers) -> stats``, at the depths that ran two horizons or more (a depth of one
+    horizon, such as Figure 3's 64-layer LAC critic, is Figure 3's point and not a row of the heatmap)."""
+    alone = one_horizon_depths(rows)
+    return {k: c for k, c in _nstep_cells(rows).items() if k[1] not in alone}
 
 
 def actor_points(rows: list[dict]) -> dict:
@@ -160,6 +175,9 @@ def nstep_markdown(rows: list[dict]) -> str:
             c = pts.get((n, d))
             cells.append("" if c is None else ("queued" if c["mean"] is None else _cell_text(c, ".1f")))
         out.append(f"| {n} | " + " | ".join(cells) + " |")
+    if alone := one_horizon_depths(rows):
+        out += ["", "Left out of the grid, for it ran one horizon only: " + ", ".join(f"{d} layers" for d in alone)
+                + " (Figure 3 has it)."]  # fmt: skip
     ses = [c["episode_se"] for c in pts.values() if c.get("episode_se") is not None]
     if ses:
         span = f"{min(ses):.1f} to {max(ses):.1f} points"
