@@ -80,19 +80,20 @@ def _nstep_cells(rows: list[dict]) -> dict:
     return _points(rows, key)
 
 
-def one_horizon_depths(rows: list[dict]) -> list[int]:
-    """Depths of the residual categorical critic that ran a single n-step horizon: they compare no horizons."""
+def _nstep_grid(rows: list[dict]) -> tuple[dict, list[int]]:
+    """Figure 4's cells at the depths that ran two horizons or more, and the depths left out for they ran one (such
+    as Figure 3's 64-layer LAC critic: a point of Figure 3 that compares no horizons)."""
+    cells = _nstep_cells(rows)
     horizons: dict = {}
-    for n, d in _nstep_cells(rows):
+    for n, d in cells:
         horizons.setdefault(d, set()).add(n)
-    return sorted(d for d, ns in horizons.items() if len(ns) < 2)
+    alone = sorted(d for d, ns in horizons.items() if len(ns) < 2)
+    return {k: c for k, c in cells.items() if k[1] not in alone}, alone
 
 
 def nstep_points(rows: list[dict]) -> dict:
-    """Figure 4's cells: ``(n, layers) -> stats``, at the depths that ran two horizons or more (a depth of one
-    horizon, such as Figure 3's 64-layer LAC critic, is Figure 3's point and not a row of the heatmap)."""
-    alone = one_horizon_depths(rows)
-    return {k: c for k, c in _nstep_cells(rows).items() if k[1] not in alone}
+    """Figure 4's cells: ``(n, layers) -> stats``, at the depths that ran two horizons or more."""
+    return _nstep_grid(rows)[0]
 
 
 def actor_points(rows: list[dict]) -> dict:
@@ -157,7 +158,7 @@ def _cell_text(c: dict, fmt: str, sep: str = " ") -> str:
 
 
 def nstep_markdown(rows: list[dict]) -> str:
-    pts = nstep_points(rows)
+    pts, alone = _nstep_grid(rows)
     if not pts:
         return ""
     ns = sorted({n for n, _ in pts})
@@ -175,7 +176,7 @@ def nstep_markdown(rows: list[dict]) -> str:
             c = pts.get((n, d))
             cells.append("" if c is None else ("queued" if c["mean"] is None else _cell_text(c, ".1f")))
         out.append(f"| {n} | " + " | ".join(cells) + " |")
-    if alone := one_horizon_depths(rows):
+    if alone:
         out += ["", "Left out of the grid, for it ran one horizon only: " + ", ".join(f"{d} layers" for d in alone)
                 + " (Figure 3 has it)."]  # fmt: skip
     ses = [c["episode_se"] for c in pts.values() if c.get("episode_se") is not None]
