@@ -391,7 +391,12 @@ def test_the_scaling_figures_group_runs_by_critic_depth_n_step_and_actor_size(tm
     grid = scaling.nstep_points(rows)
     assert grid[(1, 32)]["mean"] == 50.0 and grid[(8, 4)]["mean"] is None  # unfinished: queued
     assert depth[(lac, 64)]["mean"] == 70.0 and {d for _, d in grid} == {4, 32}  # a depth of one n: no grid column
-    assert "Left out of the grid, for it ran one horizon only: 64 layers" in scaling.nstep_markdown(rows)
+    assert "Left out of the grid, for it ran one horizon only: 64 layers (Figure 3 has it)." in scaling.nstep_markdown(
+        rows
+    )
+    assert scaling.left_out_sentence([64, 128, 256]) == (
+        "Left out of the grid, for they ran one horizon only: 64 layers, 128 layers and 256 layers (Figure 3 has them)."
+    )
     assert "| 1 |  | 50.0 |" in scaling.nstep_markdown(rows) and "| 85.0 ± 7.1 (2 seeds) |" in scaling.nstep_markdown(
         rows
     )

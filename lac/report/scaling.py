@@ -91,6 +91,15 @@ def _nstep_grid(rows: list[dict]) -> tuple[dict, list[int]]:
     return {k: c for k, c in cells.items() if k[1] not in alone}, alone
 
 
+def left_out_sentence(alone: list[int]) -> str:
+    """The heatmap table's line on the depths it leaves out, in the singular or the plural as they number."""
+    names = [f"{d} layers" for d in alone]
+    listed = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
+    one = len(names) == 1
+    return (f"Left out of the grid, for {'it' if one else 'they'} ran one horizon only: {listed} "
+            f"(Figure 3 has {'it' if one else 'them'}).")  # fmt: skip
+
+
 def nstep_points(rows: list[dict]) -> dict:
     """Figure 4's cells: ``(n, layers) -> stats``, at the depths that ran two horizons or more."""
     return _nstep_grid(rows)[0]
@@ -177,8 +186,7 @@ def nstep_markdown(rows: list[dict]) -> str:
             cells.append("" if c is None else ("queued" if c["mean"] is None else _cell_text(c, ".1f")))
         out.append(f"| {n} | " + " | ".join(cells) + " |")
     if alone:
-        out += ["", "Left out of the grid, for it ran one horizon only: " + ", ".join(f"{d} layers" for d in alone)
-                + " (Figure 3 has it)."]  # fmt: skip
+        out += ["", left_out_sentence(alone)]
     ses = [c["episode_se"] for c in pts.values() if c.get("episode_se") is not None]
     if ses:
         span = f"{min(ses):.1f} to {max(ses):.1f} points"
