@@ -93,9 +93,9 @@ def _nstep_grid(rows: list[dict]) -> tuple[dict, list[int]]:
 
 def left_out_sentence(alone: list[int]) -> str:
     """The heatmap table's line on the depths it leaves out, in the singular or the plural as they number."""
+    one = len(alone) == 1
     names = [f"{d} layers" for d in alone]
-    listed = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " and " + names[-1]
-    one = len(names) == 1
+    listed = names[0] if one else ", ".join(names[:-1]) + " and " + names[-1]
     return (f"Left out of the grid, for {'it' if one else 'they'} ran one horizon only: {listed} "
             f"(Figure 3 has {'it' if one else 'them'}).")  # fmt: skip
 
